@@ -23,7 +23,6 @@ import argparse
 import json
 import math
 import sys
-from pathlib import Path
 from typing import Sequence
 
 __all__ = ["main"]
@@ -205,30 +204,13 @@ def _cmd_simulate(args) -> int:
     except ValueError as e:
         raise CliError(str(e)) from None
     res = rollout(p, ctrl, gains, jnp.asarray(x0, jnp.float64), cfg, sensor=sensor, key=key)
-    tr = res.trajectory
-    t = np.asarray(tr.t)
-    x = np.asarray(tr.x)
-    u = np.asarray(tr.u)
-    # append the final state so t spans [0, duration]
-    t = np.append(t, cfg.n_steps * cfg.dt)
-    x = np.vstack([x, np.asarray(res.x_final)[None]])
-    u = np.append(u, u[-1])
-    extra = {k: np.append(np.asarray(v), np.asarray(v)[-1]) for k, v in tr.extra.items()}
+    from .viz import from_rollout, save_npz
+
+    traj = from_rollout(res, cfg)
+    t, x, u, extra = traj
     m = {k: (bool(v) if np.asarray(v).dtype == bool else float(v)) for k, v in res.metrics._asdict().items()}
     if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(
-            out,
-            t=t,
-            x=x,
-            u=u,
-            controller=np.array(args.controller),
-            input=np.array(args.input or ""),
-            dt=np.array(cfg.dt),
-            **{f"extra_{k}": v for k, v in extra.items()},
-            **{f"metric_{k}": np.array(v) for k, v in m.items()},
-        )
+        save_npz(args.out, traj, metrics=m, controller=args.controller, input=args.input or "", dt=cfg.dt)
     summary = {
         "controller": args.controller,
         "input": args.input,

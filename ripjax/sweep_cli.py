@@ -6,12 +6,16 @@
                  [--dist FILE.toml | --dist-preset NAME] [--n N] [--chunk N] [--seed N]
                  [--out DIR] [--duration S] [--dt S] [--dtype float32|float64]
                  [--format parquet|csv] [--bins B] [--worst K] [--no-plot] [--no-progress]
-                 [--json] [--devices N]
+                 [--json] [--devices N] [--rerun FILE.rrd] [--spawn] [--no-trajectories]
                  [--coordinator HOST:PORT --num-processes Q --process-id I]
     ripjax sweep --print-dist NAME
 
-``DIR`` gets ``summary.json``, ``samples.parquet`` (or ``.csv``) and ``sensitivity.png``.
-Without ``--out`` only the summary is printed. A multi-host run starts the same command on
+``DIR`` gets ``summary.json``, ``samples.parquet`` (or ``.csv``), ``sensitivity.png`` and
+the trajectories of the best, median and worst samples, ``best.npz``, ``median.npz`` and
+``worst.npz`` (re-simulated after the sweep: :mod:`ripjax.sweep.replay`; not with
+``--no-trajectories``), which ``ripjax viz DIR`` records. Without ``--out`` only the
+summary is printed. ``--rerun FILE.rrd`` writes the Rerun recording of those three
+samples (headless); ``--spawn`` opens the viewer on it. A multi-host run starts the same command on
 every host with ``--coordinator`` (process 0's address), ``--num-processes`` and its own
 ``--process-id``; process 0 writes the files. See ``docs/sweeps.md``.
 """
@@ -23,8 +27,10 @@ import json
 import sys
 import time
 import warnings
+from pathlib import Path
 
 from .cli import CliError, _add_plant_args, _int_at_least, _plant, _positive_float, _preset_name
+from .viz_cli import add_recording_args, record_sweep_output, recording_path
 
 __all__ = ["add_sweep_parser"]
 
@@ -57,6 +63,9 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the whole summary as JSON")
     p.add_argument("--devices", type=_int_at_least("--devices", 1), default=None, metavar="N",
                    help="CPU devices to shard over (default: one per usable core)")  # fmt: skip
+    add_recording_args(p)
+    p.add_argument("--no-trajectories", action="store_true",
+                   help="with --out: do not re-simulate and save best/median/worst.npz")  # fmt: skip
     p.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="jax.distributed coordinator (process 0)")
     p.add_argument("--num-processes", type=_int_at_least("--num-processes", 1), default=None, metavar="Q")
     p.add_argument("--process-id", type=_int_at_least("--process-id", 0), default=None, metavar="I")
@@ -126,6 +135,7 @@ def _cmd_sweep(args) -> int:
             dist = dist_preset(args.dist_preset)
     except DistributionError as e:
         raise CliError(str(e)) from None
+    rec_path = recording_path(args)  # a bad --rerun is refused before the sweep runs
     _start_jax(args)
 
     from .closed_loop import build, load_config
@@ -147,6 +157,17 @@ def _cmd_sweep(args) -> int:
         raise CliError(str(e)) from None
     if res is None:  # not process 0
         return 0
+    want_npz = args.out is not None and not args.no_trajectories
+    if want_npz or rec_path is not None:
+        from .sweep import save_best_median_worst
+
+        reps = save_best_median_worst(res, cl, model, dist, args.out if want_npz else None)
+        if want_npz:
+            res.setdefault("files", {})["trajectories"] = [f"{r}.npz" for r in reps]
+            Path(args.out, "summary.json").write_text(json.dumps(res, indent=1))
+        if rec_path is not None:
+            record_sweep_output(args, res, {r: rep["trajectory"] for r, rep in reps.items()}, model)
+            res["recording"] = str(rec_path)
     if args.json:
         print(json.dumps(res))
         return 0
@@ -181,5 +202,9 @@ def _print_summary(res: dict, out) -> None:
     print(f"time: {t['wall_s']:.1f} s wall ({t['compile_s']:.1f} s compile), {t['rollouts_per_s']:,.0f} rollouts/s "
           f"on {t['devices_per_process']} device(s) x {t['processes']} process(es)")  # fmt: skip
     if out:
-        print(f"written: {out}/summary.json, {out}/{res['files']['samples']}"
-              + (f", {out}/{res['files']['sensitivity_plot']}" if "sensitivity_plot" in res["files"] else ""))  # fmt: skip
+        files = [res["files"]["samples"]] + [res["files"][k] for k in ("sensitivity_plot",) if k in res["files"]]
+        files += res["files"].get("trajectories", [])
+        print(f"written: {out}/summary.json, " + ", ".join(f"{out}/{f}" for f in files))
+    if "recording" in res:
+        rec = res["recording"]
+        print(f"recording of the best, median and worst samples written to {rec} (open it with: rerun {rec})")

@@ -48,7 +48,8 @@ from pathlib import Path
 
 from .cli import CliError, _add_plant_args
 
-__all__ = ["add_recording_args", "add_viz_parser", "record_simulation", "recording_path"]
+__all__ = ["add_recording_args", "add_viz_parser", "record_simulation", "record_sweep_output", "record_tune_output",
+           "recording_path", "sweep_sample"]
 
 
 def add_recording_args(p: argparse.ArgumentParser) -> None:
@@ -231,22 +232,49 @@ def _cmd_viz(args) -> int:
             files = [(f.stem, f) for f in sorted(src.glob("*.npz"))]
         if not files:
             raise CliError(f"{src}: no result.json, and no trajectories (best/median/worst.npz or *.npz) to record")
-        samples = {}
-        for role, f in files:
-            s = {"trajectory": load(f)}
-            info = summary.get(role) if isinstance(summary, dict) else None
-            if isinstance(info, dict):
-                if isinstance(info.get("params"), dict):
-                    s["params"] = {k: v for k, v in info["params"].items() if _finite(v)}
-                for key in ("score", "fitness", "iae_alpha"):
-                    if _finite(info.get(key)):
-                        s["score"] = info[key]
-                        break
-            samples[role] = s
+        picks = (summary or {}).get("best_median_worst") or {}
+        samples = {role: sweep_sample(load(f), picks.get(role)) for role, f in files}
         R.record_sweep(samples, out, params=p, e_ref=e_ref, name=f"sweep {src.name}", spawn=args.spawn)
         what = f"{len(samples)} trajectories ({', '.join(samples)})"
     print(f"recording of {what} written to {out} (open it with: rerun {out})")
     return 0
+
+
+_SWEEP_METRICS = ("success", "diverged", "iae_theta", "swingup_time", "settling_time", "u_max", "theta_max")
+
+
+def sweep_sample(trajectory, row: dict | None) -> dict:
+    """A sample for :func:`ripjax.viz.record_sweep` from its trajectory and its row of
+    ``summary["best_median_worst"]``: the sampled values (``plant.m_p`` as ``m_p``, so
+    that the drawing uses it; ``x0.tilt`` etc. as they are) label it, ``iae_alpha`` is
+    its score, and the other metrics go to the summary table."""
+    s = {"trajectory": trajectory}
+    if isinstance(row, dict):
+        s["params"] = {k.removeprefix("plant."): v for k, v in row.items() if "." in k and _finite(v)}
+        if _finite(row.get("iae_alpha")):
+            s["score"] = row["iae_alpha"]
+        s["metrics"] = {k: row[k] for k in _SWEEP_METRICS if isinstance(row.get(k), (bool, int, float))}
+        if "index" in row:
+            s["metrics"] = {"index": row["index"], **s["metrics"]}
+    return s
+
+
+def record_sweep_output(args, summary: dict, trajectories: dict, plant) -> Path | None:
+    """After ``ripjax sweep``: the recording ``--rerun``/``--spawn`` ask for, of the
+    re-simulated best, median and worst samples (``trajectories``: ``{role: trajectory}``),
+    labelled from ``summary["best_median_worst"]``. Returns the path written."""
+    path = recording_path(args)
+    if path is None:
+        return None
+    from .viz.recording import record_sweep
+
+    if not trajectories:
+        raise CliError("--rerun: no sample completed, so there is no best, median or worst rollout to record")
+    picks = summary.get("best_median_worst") or {}
+    samples = {role: sweep_sample(tr, picks.get(role)) for role, tr in trajectories.items()}
+    record_sweep(samples, path, params=plant, name=f"sweep {summary['setup']['controller']}",
+                 spawn=bool(getattr(args, "spawn", False)))  # fmt: skip
+    return path
 
 
 def _best_rollout(src: Path, result: dict, problem: dict, plant):

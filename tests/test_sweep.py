@@ -12,10 +12,10 @@ import ripjax
 from ripjax.cli import main
 from ripjax.closed_loop import build
 from ripjax.distributions import load_dist
-from ripjax.sweep import read_samples, run_sweep
+from ripjax.sweep import read_samples, replay_samples, run_sweep
 from ripjax.sweep.runner import ALIGN, plan_chunks
 from ripjax.sweep.stats import LogHistogram, logistic_regression, mutual_information_bits, wilson
-from ripjax.sweep.summary import QUANTILE_METRICS
+from ripjax.sweep.summary import QUANTILE_METRICS, OnlineSummary
 
 SENSOR = {"noise_std": [1e-3, 1e-3], "counts_per_rev": 2048.0}
 DIST = """\
@@ -105,6 +105,102 @@ def test_worst_samples_are_the_worst(swept):
     assert [w["index"] for w in res["worst"]] == order.tolist()
     w = res["worst"][0]
     assert w["plant.m_p"] == s["plant.m_p"][order[0]] and w["iae_alpha"] == pytest.approx(float(s["iae_alpha"][order[0]]))
+
+
+def _by_iae(idx, iae):
+    """``idx`` ordered by ``iae`` (ties: smaller index first)."""
+    return idx[np.lexsort((idx, iae[idx]))]
+
+
+def test_best_median_worst_follow_their_rules(swept):
+    res, s, _ = swept
+    acc, succ, div = (s[c].astype(bool) for c in ("accepted", "success", "diverged"))
+    done = acc & ~div
+    iae = s["iae_alpha"].astype(np.float64)
+    bmw = res["best_median_worst"]
+    assert succ.any()
+    best = _by_iae(np.flatnonzero(succ), iae)[0]
+    completed = _by_iae(np.flatnonzero(done), iae)
+    median = completed[(completed.size - 1) // 2]
+    assert bmw["best"]["index"] == best and bmw["median"]["index"] == median
+    assert bmw["worst"]["index"] == res["worst"][0]["index"]
+    for role, i in (("best", best), ("median", median)):
+        row = bmw[role]
+        assert row["plant.m_p"] == s["plant.m_p"][i] and row["x0.tilt"] == s["x0.tilt"][i]
+        assert row["iae_alpha"] == pytest.approx(float(iae[i])) and row["success"] == bool(succ[i])
+    # the best is better than every other successful sample; the median splits the completed ones
+    assert (iae[succ] >= bmw["best"]["iae_alpha"] * (1 - 1e-6)).all()
+    below = (iae[done] < bmw["median"]["iae_alpha"]).sum()
+    assert below <= (done.sum() - 1) // 2 <= below + (iae[done] == bmw["median"]["iae_alpha"]).sum()
+
+
+def test_median_pool_is_the_first_completed_samples_whatever_the_chunking(swept):
+    """The median is taken over the first ``median_pool`` completed samples, fed in any chunks."""
+    res, s, _ = swept
+    spec = _swept_spec()  # the sweep's own, rebuilt from the same file
+    rows = {c: np.asarray(v) for c, v in s.items()}
+    rows["rejected_code"] = np.where(rows["accepted"].astype(bool), -1, 0).astype(np.int32)
+    done = np.flatnonzero(rows["accepted"].astype(bool) & ~rows["diverged"].astype(bool))
+    pool = 40
+    first = done[:pool]
+    iae = rows["iae_alpha"].astype(np.float64)
+    expect = _by_iae(first, iae)[(pool - 1) // 2]
+    picks = []
+    for cuts in ([N], [17, 100, N], list(range(7, N, 7)) + [N]):
+        summ = OnlineSummary(spec, median_pool=pool)
+        a = 0
+        for b in cuts:
+            summ.update({c: v[a:b] for c, v in rows.items()})
+            a = b
+        picks.append(summ.best_median_worst())
+    assert all(p["median"]["index"] == expect for p in picks)
+    assert all(p["best"]["index"] == res["best_median_worst"]["best"]["index"] for p in picks)
+
+
+def _swept_spec():
+    from ripjax.sweep.runner import default_x0
+
+    p = ripjax.preset("qube2")
+    return load_dist_text(DIST).merged(default_x0("lqg")).resolve(p)
+
+
+def load_dist_text(text):
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        f = Path(d) / "dist.toml"
+        f.write_text(text)
+        return load_dist(f)
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_replay_reproduces_sweep_samples_bitwise(tmp_path, dtype):
+    """A sample drawn and simulated again (sensor noise and disturbance included) has
+    exactly the sweep's values and metrics, and its trajectory starts at the sample's x0."""
+    p = ripjax.preset("qube2")
+    cl = build("lqg", p, {"sensor": SENSOR}, preset_name="qube2")
+    dist = load_dist_text(DIST)
+    kw = dict(seed=5, duration=0.3, dtype=dtype)
+    run_sweep(cl, p, dist, n=64, chunk=64, block=64, out=tmp_path, plot=False, **kw)
+    s = read_samples(tmp_path / "samples.parquet")
+    acc = s["accepted"].astype(bool)
+    idx = [int(np.flatnonzero(~acc)[0]), 0, 9, 63]
+    reps = replay_samples(cl, p, dist, idx, save_every=1, **kw)
+    for i, rep in zip(idx, reps):
+        assert rep["index"] == i and rep["accepted"] == acc[i]
+        for c, v in rep["values"].items():
+            assert v == float(s[c][i]), c
+        if not acc[i]:
+            continue
+        m = rep["result"].metrics
+        for c in ("iae_alpha", "iae_theta", "u_max", "theta_max", "u_energy", "t_last_out"):
+            assert float(getattr(m, c)) == float(s[c][i]), (i, c)
+        assert bool(m.success) == bool(s["success"][i])
+        tr = rep["result"].trajectory
+        assert float(tr.t[0]) == 0.0 and float(tr.x[0, 2]) == pytest.approx(np.pi + s["x0.tilt"][i])
+        assert rep["plant"].m_p == pytest.approx(s["plant.m_p"][i])
+    with pytest.raises(ValueError, match="index must be an integer >= 0"):
+        replay_samples(cl, p, dist, [-1], **kw)
 
 
 def test_sensitivity_bins_add_up(swept):

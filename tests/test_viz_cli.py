@@ -102,8 +102,10 @@ def test_viz_tune_dir(capsys, tmp_path):
 def test_viz_sweep_dir_and_plain_dir(capsys, tmp_path):
     d = tmp_path / "sweep"
     d.mkdir()
-    summary = {"best": {"params": {"m_p": 0.02}, "score": 0.1}, "median": {"params": {"m_p": 0.03}, "score": 0.2},
-               "worst": {"params": {"m_p": 0.05}, "score": None}}  # fmt: skip
+    rows = {"best": {"index": 4, "plant.m_p": 0.02, "iae_alpha": 0.1, "success": True},
+            "median": {"index": 0, "plant.m_p": 0.03, "iae_alpha": 0.2, "success": False},
+            "worst": {"index": 9, "plant.m_p": 0.05, "iae_alpha": None, "diverged": True}}  # fmt: skip
+    summary = {"best_median_worst": rows}
     (d / "summary.json").write_text(json.dumps(summary))
     for role in ("best", "median", "worst"):
         npz, _ = _simulate(capsys, tmp_path, role)
@@ -114,11 +116,53 @@ def test_viz_sweep_dir_and_plain_dir(capsys, tmp_path):
     for role in ("best", "median", "worst"):
         assert f"/plots/angles/alpha/{role}" in rec
         assert rec[f"/world/{role}/base"]["static"]["Boxes3D:labels"][0].startswith(f"{role}: m_p=")
+    assert "score=0.1)" in rec["/world/best/base"]["static"]["Boxes3D:labels"][0]
+    assert "index=9" in rec["/sweep/summary"]["static"]["TextDocument:text"][0]
     # a folder of trajectories without a summary: one tree per file
     (d / "summary.json").unlink()
     rc, out, err = _run(capsys, "viz", d, "--out", tmp_path / "plain.rrd")
     assert rc == 0, err
     assert {"/world/best/base", "/world/median/base", "/world/worst/base"} <= set(R.read_recording(tmp_path / "plain.rrd"))
+
+
+def test_sweep_rerun_records_the_best_median_and_worst_samples(capsys, tmp_path):
+    """``ripjax sweep --out D --rerun F``: the three samples are re-simulated, saved as
+    D/ROLE.npz and recorded, each drawn with its own sampled geometry and labelled with
+    its values; their metrics are the sweep's; ``ripjax viz D`` records the same."""
+    d, rrd = tmp_path / "sweep", tmp_path / "sweep.rrd"
+    rc, out, err = _run(capsys, "sweep", "--preset", "qube2", "--controller", "lqr", "--dist-preset", "qube2-tolerances",
+                        "--n", "128", "--duration", "0.5", "--out", d, "--rerun", rrd, "--no-progress", "--no-plot")  # fmt: skip
+    assert rc == 0, err
+    assert f"written to {rrd}" in out and f"{d}/best.npz" in out
+    summary = json.loads((d / "summary.json").read_text())
+    assert summary["files"]["trajectories"] == ["best.npz", "median.npz", "worst.npz"]
+    rows = summary["best_median_worst"]
+    rec = R.read_recording(rrd)
+    for role in ("best", "median", "worst"):
+        row = rows[role]
+        data = np.load(d / f"{role}.npz")
+        assert int(data["index"]) == row["index"] and str(data["role"]) == role
+        # the re-simulated sample is the swept one, bit for bit
+        assert float(data["metric_iae_alpha"]) == row["iae_alpha"]
+        assert bool(data["metric_success"]) == row["success"]
+        assert data["x"][0, 2] == pytest.approx(np.pi + row["x0.tilt"])
+        assert data["t"][-1] == pytest.approx(0.5)
+        np.testing.assert_allclose(rec[f"/plots/angles/alpha/{role}"]["Scalars:scalars"], data["x"][:, 2], rtol=1e-6)
+        pend = rec[f"/world/{role}/arm/pendulum"]["static"]["Capsules3D:lengths"]
+        assert pend == pytest.approx([row["plant.l_p"]])
+        assert rec[f"/world/{role}/base"]["static"]["Boxes3D:labels"][0].startswith(f"{role}: m_p=")
+    assert rows["best"]["iae_alpha"] <= rows["median"]["iae_alpha"] <= rows["worst"]["iae_alpha"]
+    rc, out, err = _run(capsys, "viz", d)
+    assert rc == 0, err
+    again = R.read_recording(d / "recording.rrd")
+    assert {k for k in again if k.startswith("/world/")} == {k for k in rec if k.startswith("/world/")}
+
+
+def test_sweep_refuses_a_bad_recording_path_before_running(capsys, tmp_path):
+    rc, out, err = _run(capsys, "sweep", "--controller", "lqr", "--n", "8", "--out", tmp_path / "o",
+                        "--rerun", tmp_path / "rec.txt")  # fmt: skip
+    assert rc == 2 and "--rerun: the recording must be a .rrd file" in err
+    assert not (tmp_path / "o").exists()
 
 
 def test_viz_tune_dir_resimulates_the_best_candidate(capsys, tmp_path):

@@ -7,16 +7,19 @@ up and balance, and how well.
 - :mod:`ripjax.sweep.summary`: the online reduction (rates, intervals, quantiles, worst
   samples, sensitivity);
 - :mod:`ripjax.sweep.writer`: the per-sample file (Parquet or CSV);
+- :mod:`ripjax.sweep.replay`: samples simulated again with their trajectories (the best,
+  median and worst, for ``ripjax sweep --rerun`` and ``ripjax viz``);
 - :mod:`ripjax.sweep.stats`, :mod:`ripjax.sweep.plot`.
 
 The command line is ``ripjax sweep`` (:mod:`ripjax.sweep_cli`); usage and measured
 numbers are in ``docs/sweeps.md``.
 """
 
+from .replay import replay_samples, save_best_median_worst
 from .runner import METRIC_COLUMNS, default_x0, plan_chunks, run_sweep
 from .stats import wilson
 from .summary import OnlineSummary
 from .writer import SampleWriter, read_samples
 
-__all__ = ["run_sweep", "default_x0", "plan_chunks", "METRIC_COLUMNS", "wilson", "OnlineSummary", "SampleWriter",
-           "read_samples"]  # fmt: skip
+__all__ = ["run_sweep", "replay_samples", "save_best_median_worst", "default_x0", "plan_chunks", "METRIC_COLUMNS",
+           "wilson", "OnlineSummary", "SampleWriter", "read_samples"]  # fmt: skip

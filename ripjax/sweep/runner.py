@@ -101,11 +101,14 @@ def _cast_floats(tree, dtype):
     return jax.tree_util.tree_map(c, tree)
 
 
-def _one_sample(cfg, controller, spec: ResolvedSpec, dtype, with_sensor: bool):
-    """``one(idx, gains, base_sensor, key) -> outputs`` of the sample with global index ``idx``."""
+def _sample_setup(spec: ResolvedSpec, dtype, with_sensor: bool):
+    """``setup(idx, base_sensor, key) -> (vals, ok, code, simulate_args)``: the sample with
+    global index ``idx``, drawn from ``fold_in(key, idx)``, and the arguments after
+    ``(cfg, controller)`` that :func:`ripjax.rollout.simulate` gets for it (``gains`` is
+    left out: ``simulate_args`` is ``(plant, x0, key, sensor, disturbance)``)."""
     base = spec.base_params()
 
-    def one(idx, gains, bsens, key):
+    def setup(idx, bsens, key):
         k = jax.random.fold_in(key, idx)
         vals = spec.sample(k, idx)
         plant = spec.plant(vals)
@@ -135,7 +138,18 @@ def _one_sample(cfg, controller, spec: ResolvedSpec, dtype, with_sensor: bool):
             def disturbance(t):
                 return jnp.where((t >= t_a) & (t < t_b), amp, zero)
 
-        res = simulate(cfg, controller, plant_sim, gains, x0_sim, jax.random.fold_in(k, 1), sensor, disturbance)
+        return vals, ok, code, (plant_sim, x0_sim, jax.random.fold_in(k, 1), sensor, disturbance)
+
+    return setup
+
+
+def _one_sample(cfg, controller, spec: ResolvedSpec, dtype, with_sensor: bool):
+    """``one(idx, gains, base_sensor, key) -> outputs`` of the sample with global index ``idx``."""
+    setup = _sample_setup(spec, dtype, with_sensor)
+
+    def one(idx, gains, bsens, key):
+        vals, ok, code, (plant, x0, k, sensor, disturbance) = setup(idx, bsens, key)
+        res = simulate(cfg, controller, plant, gains, x0, k, sensor, disturbance)
         return {"values": vals, "accepted": ok, "code": code, "metrics": res.metrics._asdict()}
 
     return one
@@ -203,6 +217,20 @@ def _rows(out, spec: ResolvedSpec, first: int, valid: int) -> dict[str, np.ndarr
     return rows
 
 
+def _setup(closed_loop: ClosedLoop, model: PlantParams, dist: DistSpec | None, duration, dt, jdtype, save_every=None):
+    """What a sweep's samples share: ``(spec, cfg, with_sensor, base_sensor, gains)``."""
+    spec = (dist or DistSpec(())).merged(default_x0(closed_loop.name)).resolve(model)
+    ctrl_every = int(round(closed_loop.ctrl_dt / dt))
+    cfg = RolloutConfig(duration=duration, dt=dt, ctrl_every=ctrl_every, save_every=save_every)
+    with_sensor = closed_loop.sensor is not None or spec.has_sensor
+    if closed_loop.sensor is not None:
+        ns = np.broadcast_to(np.asarray(closed_loop.sensor.noise_std, np.float64), (2,))
+        bsens = np.array([ns[0], ns[1], float(np.asarray(closed_loop.sensor.counts_per_rev))])
+    else:
+        bsens = np.zeros(3)
+    return spec, cfg, with_sensor, bsens, _cast_floats(closed_loop.gains, jdtype)
+
+
 def run_sweep(
     closed_loop: ClosedLoop,
     model: PlantParams,
@@ -251,9 +279,7 @@ def run_sweep(
     fmt = fmt or ("parquet" if have_pyarrow() else "csv")
     jdtype = jnp.dtype(dtype)
 
-    spec = (dist or DistSpec(())).merged(default_x0(closed_loop.name)).resolve(model)
-    ctrl_every = int(round(closed_loop.ctrl_dt / dt))
-    cfg = RolloutConfig(duration=duration, dt=dt, ctrl_every=ctrl_every)
+    spec, cfg, with_sensor, bsens, gains = _setup(closed_loop, model, dist, duration, dt, jdtype)
 
     mesh = device_mesh(devices)
     n_dev = int(mesh.devices.size)
@@ -267,13 +293,6 @@ def run_sweep(
     n_chunks = _ceil(n, chunk_len)
     n_rounds = _ceil(n_chunks, n_proc)
 
-    with_sensor = closed_loop.sensor is not None or spec.has_sensor
-    if closed_loop.sensor is not None:
-        ns = np.broadcast_to(np.asarray(closed_loop.sensor.noise_std, np.float64), (2,))
-        bsens = np.array([ns[0], ns[1], float(np.asarray(closed_loop.sensor.counts_per_rev))])
-    else:
-        bsens = np.zeros(3)
-    gains = _cast_floats(closed_loop.gains, jdtype)
     key_data = jax.random.key_data(jax.random.key(seed))
     devs = list(mesh.devices.flat)
     t_c = time.perf_counter()

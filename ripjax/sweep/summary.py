@@ -4,6 +4,15 @@
 and keeps bounded state: counts, log-binned histograms for quantiles, the ``k`` worst
 samples, success counts binned along every sampled entry, and the first
 ``fit_samples`` accepted samples for the logistic-regression ranking.
+
+It also picks three samples to look at (``summary["best_median_worst"]``, re-simulated
+and recorded by ``ripjax sweep --rerun``): the **best** (the successful sample with the
+smallest ``iae_alpha``; the completed one with the smallest when none succeeded), the
+**median** (the completed sample whose ``iae_alpha`` is the lower median over the first
+``median_pool`` completed samples: exact for sweeps up to that size, an unbiased
+estimate's sample beyond) and the **worst** (the first of the worst samples: diverged,
+then failed, then the largest ``iae_alpha``). Ties go to the smaller index. "Completed"
+is accepted and not diverged.
 """
 
 from __future__ import annotations
@@ -99,7 +108,8 @@ class _Binner:
 class OnlineSummary:
     """Reduce per-sample rows (dicts of equal-length arrays) into the sweep's summary."""
 
-    def __init__(self, spec: ResolvedSpec, *, bins: int = 10, worst: int = 10, fit_samples: int = 20000):
+    def __init__(self, spec: ResolvedSpec, *, bins: int = 10, worst: int = 10, fit_samples: int = 20000,
+                 median_pool: int = 20000):  # fmt: skip
         self.spec = spec
         self.n = 0
         self.accepted = 0
@@ -117,6 +127,9 @@ class OnlineSummary:
         self.fit_x: list[np.ndarray] = []
         self.fit_y: list[np.ndarray] = []
         self.fit_n = 0
+        self.median_pool = median_pool
+        self.pool: dict[str, np.ndarray] | None = None  # first completed samples, for the median
+        self.best: dict[str, np.ndarray] | None = None  # one row
 
     def update(self, rows: Mapping[str, np.ndarray]) -> None:
         acc = np.asarray(rows["accepted"], bool)
@@ -136,6 +149,7 @@ class OnlineSummary:
         for v in self.varied:
             self.binners[v].add(np.asarray(rows[v], np.float64), acc, succ)
         self._update_worst(rows, acc, succ, div)
+        self._update_best_median(rows, succ, done)
         if self.fit_n < self.fit_samples and self.varied:
             take = np.flatnonzero(acc)[: self.fit_samples - self.fit_n]
             if take.size:
@@ -156,6 +170,52 @@ class OnlineSummary:
         iae = np.nan_to_num(np.asarray(cand["iae_alpha"], np.float64), nan=np.inf)
         order = np.lexsort((cand["index"], -iae, -severity))[: self.k_worst]
         self.worst = {c: v[order] for c, v in cand.items()}
+
+    def _row_columns(self) -> list[str]:
+        return list(self.spec.columns) + list(WORST_METRICS)
+
+    def _update_best_median(self, rows, succ, done) -> None:
+        keep = self._row_columns()
+        iae = np.asarray(rows["iae_alpha"], np.float64)
+        # best: successful first, then the smallest IAE, then the smallest index
+        cand = np.flatnonzero(done)
+        if cand.size:
+            order = np.lexsort((cand, iae[cand], ~succ[cand]))
+            i = cand[order[0]]
+            row = {"index": np.asarray(rows["index"])[i : i + 1], **{c: np.asarray(rows[c])[i : i + 1] for c in keep}}
+            if self.best is None or (bool(row["success"][0]), -row["iae_alpha"][0]) > (
+                bool(self.best["success"][0]), -float(self.best["iae_alpha"][0])
+            ):  # fmt: skip
+                self.best = row
+        have = 0 if self.pool is None else self.pool["index"].size
+        take = cand[: max(0, self.median_pool - have)]
+        if take.size:
+            part = {"index": np.asarray(rows["index"])[take], **{c: np.asarray(rows[c])[take] for c in keep}}
+            self.pool = part if self.pool is None else {c: np.concatenate([self.pool[c], part[c]]) for c in part}
+
+    def best_median_worst(self) -> dict:
+        """``{"best": row, "median": row, "worst": row, "rule": ...}``, each row a dict of the
+        sample's ``index``, sampled values and metrics (``None`` where there is no such
+        sample: nothing completed, or no worst samples kept)."""
+
+        def row(d, i):
+            return {c: d[c][i] for c in d}
+
+        out = {"best": None, "median": None, "worst": None}
+        if self.best is not None:
+            out["best"] = row(self.best, 0)
+        if self.pool is not None and self.pool["index"].size:
+            iae = np.asarray(self.pool["iae_alpha"], np.float64)
+            order = np.lexsort((self.pool["index"], iae))
+            out["median"] = row(self.pool, order[(order.size - 1) // 2])
+        if self.worst is not None and self.worst["index"].size:
+            out["worst"] = row(self.worst, 0)
+        out["rule"] = (
+            "best: the successful sample with the least iae_alpha (the completed one if none succeeded); "
+            f"median: the lower median by iae_alpha of the first {self.median_pool} completed samples; "
+            "worst: diverged, then failed, then the largest iae_alpha"
+        )
+        return out
 
     # ------------------------------------------------------------------ result
     def _logistic(self) -> dict:
@@ -214,6 +274,7 @@ class OnlineSummary:
             "success_wilson95": list(wilson(self.success, self.accepted)),
             "quantiles": qs,
             "worst": worst,
+            "best_median_worst": self.best_median_worst(),
             "sensitivity": {
                 "ranking_by_mutual_information": ranking,
                 "mutual_information_bits": mi,

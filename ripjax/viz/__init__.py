@@ -19,6 +19,7 @@ upright at rest (:func:`ripjax.dynamics.pendulum_energy`).
 from __future__ import annotations
 
 import importlib
+from pathlib import Path
 from typing import Any, Mapping, NamedTuple
 
 import numpy as np
@@ -26,6 +27,8 @@ import numpy as np
 __all__ = [
     "TrajectoryData",
     "as_trajectory",
+    "from_rollout",
+    "save_npz",
     "signals",
     "energy",
     "upright_energy",
@@ -125,6 +128,41 @@ def as_trajectory(obj: Any) -> TrajectoryData:
         if v.shape == t.shape:
             ex[str(k)] = v
     return TrajectoryData(t=t, x=x, u=u, extra=ex)
+
+
+def from_rollout(result, cfg) -> TrajectoryData:
+    """The trajectory a rollout saved (``result.trajectory``, kept with
+    ``RolloutConfig(save_every=...)``), with the final state ``result.x_final`` appended at
+    ``t = duration`` so that ``t`` spans the whole horizon; ``u`` and the controller's
+    values are held over that last point."""
+    tr = result.trajectory
+    if tr is None:
+        raise ValueError("this rollout kept no trajectory: run it with RolloutConfig(save_every=...)")
+    t = np.append(np.asarray(tr.t, np.float64), cfg.n_steps * cfg.dt)
+    x = np.vstack([np.asarray(tr.x, np.float64), np.asarray(result.x_final, np.float64)[None]])
+    u = np.asarray(tr.u, np.float64)
+    u = np.append(u, u[-1])
+    extra = {k: np.append(np.asarray(v), np.asarray(v)[-1]) for k, v in tr.extra.items()}
+    return TrajectoryData(t=t, x=x, u=u, extra=extra)
+
+
+def save_npz(path, traj, *, metrics: Mapping | None = None, **meta) -> None:
+    """Write a trajectory as the ``.npz`` that :func:`as_trajectory` and ``ripjax viz`` read:
+    ``t``, ``x``, ``u``, ``extra_NAME`` per controller value, ``metric_NAME`` per entry of
+    ``metrics``, and every ``meta`` entry as a 0-d array (e.g. ``controller``, ``preset``,
+    ``params``: a JSON string of plant fields, which ``ripjax viz`` draws)."""
+    tr = as_trajectory(traj)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(
+        path,
+        t=tr.t,
+        x=tr.x,
+        u=tr.u,
+        **{f"extra_{k}": v for k, v in tr.extra.items()},
+        **{f"metric_{k}": np.array(v) for k, v in (metrics or {}).items()},
+        **{k: np.array(v) for k, v in meta.items()},
+    )
 
 
 def wrap(a):

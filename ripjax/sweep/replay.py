@@ -1,0 +1,136 @@
+"""Samples of a sweep simulated again, one at a time, with their trajectories.
+
+A sweep keeps no trajectories (:mod:`ripjax.sweep.runner`: only metrics leave a chunk).
+A sample depends only on the seed, its global index and the sweep's setup, so any
+sample, e.g. one of ``summary["best_median_worst"]``, can be drawn and simulated again
+alone, this time saving its trajectory. ``ripjax sweep --rerun`` and ``--out`` use this
+to record and save the best, median and worst samples.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..closed_loop import ClosedLoop
+from ..distributions import DistSpec
+from ..params import PlantParams
+from ..rollout import simulate
+from .runner import ALIGN, _sample_setup, _setup
+
+__all__ = ["replay_samples", "ROLES", "save_best_median_worst"]
+
+ROLES = ("best", "median", "worst")
+
+
+def replay_samples(
+    closed_loop: ClosedLoop,
+    model: PlantParams,
+    dist: DistSpec | None,
+    indices,
+    *,
+    seed: int = 0,
+    duration: float = 5.0,
+    dt: float = 1e-3,
+    dtype: str = "float32",
+    save_every: int = 1,
+) -> list[dict]:
+    """Re-simulate samples of a sweep, with their trajectories.
+
+    The sample ``index`` of ``run_sweep(closed_loop, model, dist, seed=seed,
+    duration=duration, dt=dt, dtype=dtype, ...)`` is drawn again from ``(seed, index)``
+    and simulated with its trajectory kept every ``save_every`` controller samples.
+    The samples are simulated :data:`~ripjax.sweep.runner.ALIGN` at a time, in the same
+    vectorized program the sweep runs (compiled with the same options), so a replayed
+    sample's metrics are **bitwise** the sweep's, in float32 and float64, swing-ups
+    (which amplify any round-off difference) included; a rollout compiled alone differs
+    by round-off, which a 5 s swing-up amplifies to percents.
+
+    Returns, per index, a dict: ``index``, ``values`` (the sampled entries and derived
+    fields, floats), ``accepted``, ``plant`` (the simulated :class:`~ripjax.PlantParams`,
+    floats), ``cfg`` (the :class:`~ripjax.rollout.RolloutConfig`) and ``result`` (the
+    :class:`~ripjax.rollout.RolloutResult` on the host, trajectory included). A rejected
+    sample is simulated on the nominal plant, as in the sweep.
+    """
+    if dtype not in ("float32", "float64"):
+        raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
+    idx = []
+    for i in indices:
+        if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or i < 0:
+            raise ValueError(f"replay_samples: a sample index must be an integer >= 0, got {i!r}")
+        idx.append(int(i))
+    if not idx:
+        return []
+    jdtype = jnp.dtype(dtype)
+    spec, cfg, with_sensor, bsens, gains = _setup(closed_loop, model, dist, duration, dt, jdtype, save_every)
+    setup = _sample_setup(spec, jdtype, with_sensor)
+    controller = closed_loop.controller
+
+    def one(i, gains, bsens, key_data):
+        vals, ok, _, (plant, x0, k, sensor, disturbance) = setup(i, bsens, jax.random.wrap_key_data(key_data))
+        return vals, ok, plant, simulate(cfg, controller, plant, gains, x0, k, sensor, disturbance)
+
+    def lanes(ix, gains, bsens, key_data):
+        return jax.vmap(lambda i: one(i, gains, bsens, key_data))(ix)
+
+    key_data = jax.random.key_data(jax.random.key(int(seed)))
+    args = (gains, jnp.asarray(bsens), key_data)
+    n_pad = -(-len(idx) // ALIGN) * ALIGN
+    ix = np.asarray(idx + [idx[-1]] * (n_pad - len(idx)), np.int64).reshape(-1, ALIGN)
+    opts = {"xla_cpu_prefer_vector_width": 512} if jax.devices()[0].platform == "cpu" else None  # as the sweep
+    program = jax.jit(lanes).lower(ix[0], *args).compile(compiler_options=opts)
+    host = [jax.device_get(program(row, *args)) for row in ix]
+    vals, ok, plant, res = jax.tree_util.tree_map(lambda *v: np.concatenate(v), *host)
+    out = []
+    for j, i in enumerate(idx):
+        out.append({
+            "index": i,
+            "values": {k: float(v[j]) for k, v in vals.items()},
+            "accepted": bool(ok[j]),
+            "plant": PlantParams(*(float(v[j]) for v in plant)),
+            "cfg": cfg,
+            "result": jax.tree_util.tree_map(lambda v, j=j: v[j], res),
+        })  # fmt: skip
+    return out
+
+
+def save_best_median_worst(
+    summary: dict,
+    closed_loop: ClosedLoop,
+    model: PlantParams,
+    dist: DistSpec | None,
+    out: str | Path | None = None,
+) -> dict[str, dict]:
+    """Re-simulate the best, median and worst samples of a sweep (``summary``, as
+    :func:`ripjax.sweep.run_sweep` returned it for ``closed_loop``, ``model`` and ``dist``)
+    and, with ``out``, save each as ``out/ROLE.npz`` (the trajectory with the final state
+    appended, its metrics, the sample's ``index``, sampled ``values`` and simulated
+    ``params`` as JSON; ``ripjax viz out`` records them).
+
+    Returns ``{role: replay}`` (see :func:`replay_samples`) with ``trajectory``
+    (a :class:`ripjax.viz.TrajectoryData`) and ``row`` (the summary's row) added, for the
+    roles the summary has a sample for.
+    """
+    from ..viz import from_rollout, save_npz
+
+    picks = summary.get("best_median_worst") or {}
+    roles = [r for r in ROLES if isinstance(picks.get(r), dict)]
+    setup = summary["setup"]
+    reps = replay_samples(closed_loop, model, dist, [int(picks[r]["index"]) for r in roles], seed=setup["seed"],
+                          duration=setup["duration_s"], dt=setup["dt_s"], dtype=setup["dtype"])  # fmt: skip
+    out_dir = None if out is None else Path(out)
+    res = {}
+    for role, rep in zip(roles, reps):
+        traj = from_rollout(rep["result"], rep["cfg"])
+        rep = {**rep, "trajectory": traj, "row": picks[role]}
+        if out_dir is not None:
+            m = {k: np.asarray(v).item() for k, v in rep["result"].metrics._asdict().items()}
+            params = {f: v for f, v in zip(PlantParams._fields, rep["plant"])}
+            save_npz(out_dir / f"{role}.npz", traj, metrics=m, role=role, index=rep["index"], controller=closed_loop.name,
+                     values=json.dumps(rep["values"]), params=json.dumps(params))  # fmt: skip
+        res[role] = rep
+    return res
