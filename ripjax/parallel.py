@@ -49,7 +49,7 @@ from jax.sharding import Mesh, PartitionSpec
 
 from .controllers.base import Controller
 from .params import PlantParams
-from .rollout import RolloutConfig, RolloutResult
+from .rollout import ALIGN, RolloutConfig, RolloutResult, _pad
 from .sensors import Sensor
 
 # The rollout *module* (the package attribute ``ripjax.rollout`` is the function): the
@@ -61,11 +61,8 @@ __all__ = ["set_host_device_count", "usable_cores", "sharded_rollout_batch", "de
 
 _FLAG = "--xla_force_host_platform_device_count"
 _AXIS = "batch"
-# Samples per device (and per chunk) are padded to a multiple of this. XLA's CPU loop
-# emitter vectorizes a kernel only by a factor that divides its element count: an odd
-# per-device batch compiles to scalar code, 3-5x slower (measured: rollout_batch at
-# batch 5001 vs 5000). 16 = float32 lanes of AVX-512; the cost is < 16 samples/device.
-_ALIGN = 16
+# Samples per device (and per chunk) are padded to a multiple of this (see ripjax.rollout.ALIGN).
+_ALIGN = ALIGN
 
 
 def usable_cores() -> int:
@@ -181,24 +178,6 @@ def _runner(vector_width: int | None):
         )(params, gains, x0, keys, sensor)
 
     return run
-
-
-def _pad(tree, axes_tree, b: int, bp: int):
-    """Pad the batched leaves of ``tree`` (axis 0, size ``b``) to ``bp`` by repeating the last sample.
-
-    ``axes_tree``: 0 / None per leaf (or a prefix of ``tree``, e.g. None for a shared tree).
-    """
-    if bp == b:
-        return tree
-    idx = np.minimum(np.arange(bp), b - 1)
-    flat_ax, ax_def = jax.tree_util.tree_flatten(axes_tree, is_leaf=lambda v: v is None)
-    flat = ax_def.flatten_up_to(tree)
-
-    def pad(v):
-        v = v if isinstance(v, jax.Array) else jnp.asarray(v)  # jax.Array covers PRNG key arrays
-        return v[idx]
-
-    return ax_def.unflatten([pad(v) if a == 0 else v for v, a in zip(flat, flat_ax)])
 
 
 def sharded_rollout_batch(

@@ -233,6 +233,8 @@ def _simulate(
     dt = cfg.dt
     dtype = jnp.asarray(x0).dtype
     params = jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype), params)
+    gains = _cast_floating(gains, dtype)  # float64 designs run in a float32 rollout
+    sensor = _cast_floating(sensor, dtype)
     x0 = jnp.asarray(x0, dtype)
     xs0 = state_to_tuple(x0)
     zero = jnp.zeros((), dtype)
@@ -388,12 +390,48 @@ def rollout(
 
     ``key`` seeds the sensor noise (ignored without ``sensor``); ``disturbance`` is a pure
     function ``t -> tau_p`` [N m] (a static argument: pass the same function object to reuse
-    the compilation). The state's dtype (``x0``) sets the computation's precision.
+    the compilation). The state's dtype (``x0``) sets the computation's precision (params, floating gains
+    and sensor leaves are cast to it).
     """
     x0 = jnp.asarray(x0)
     if x0.shape != (4,):
         raise ValueError(f"x0 must have shape (4,) = (theta, theta_dot, alpha, alpha_dot), got {x0.shape}")
     return _rollout_jit(cfg, controller, params, gains, x0, _default_key(key), sensor, disturbance)
+
+
+# Batches are padded to a multiple of this. XLA's CPU loop emitter vectorizes a kernel only
+# by a factor that divides its element count: an odd batch compiles to scalar code, 2-5x
+# slower (measured: rollout_batch at batch 1001 vs 1000, 5001 vs 5000). 16 = float32
+# lanes of AVX-512; the cost is < 16 rollouts.
+ALIGN = 16
+
+
+def _pad(tree, axes_tree, b: int, bp: int):
+    """Pad the batched leaves of ``tree`` (axis 0, size ``b``) to ``bp`` by repeating the last sample.
+
+    ``axes_tree``: 0 / None per leaf (or a prefix of ``tree``, e.g. None for a shared tree).
+    """
+    if bp == b:
+        return tree
+    idx = np.minimum(np.arange(bp), b - 1)
+    flat_ax, ax_def = jax.tree_util.tree_flatten(axes_tree, is_leaf=lambda v: v is None)
+    flat = ax_def.flatten_up_to(tree)
+
+    def pad(v):
+        v = v if isinstance(v, jax.Array) else jnp.asarray(v)  # jax.Array covers PRNG key arrays
+        return v[idx]
+
+    return ax_def.unflatten([pad(v) if a == 0 else v for v, a in zip(flat, flat_ax)])
+
+
+def _cast_floating(tree, dtype):
+    """Floating leaves of ``tree`` cast to ``dtype``; other leaves (integers, keys) as they are."""
+
+    def cast(v):
+        v = jnp.asarray(v)
+        return v.astype(dtype) if jnp.issubdtype(v.dtype, jnp.floating) else v
+
+    return jax.tree_util.tree_map(cast, tree)
 
 
 def _batch_axes(tree, base_ndim: Callable[[Any], int]):
@@ -448,11 +486,21 @@ def rollout_batch(
     was drawn around), is given: then every gains leaf with one more axis than its
     counterpart in ``gains_base`` is batched. Each rollout gets its own key
     ``fold_in(key, b)``. Results carry the batch axis in front.
+
+    The batch runs padded to a multiple of :data:`ALIGN` (copies of the last rollout,
+    dropped from the results), so that any batch size compiles to vector code.
+    Floating gains and sensor leaves run in the dtype of ``x0``, as in :func:`rollout`.
     """
     x0 = jnp.asarray(x0)
     axes, b = _resolve_batch(params, gains, x0, sensor, gains_base, "rollout_batch")
-    keys = batch_keys(key, b)
-    return _rollout_batch_jit(cfg, controller, params, gains, x0, keys, sensor, disturbance, _AxesKey(axes))
+    p_ax, g_ax, x_ax, s_ax = axes
+    bp = -(-b // ALIGN) * ALIGN  # padded with copies of the last rollout, dropped below
+    keys = _pad(batch_keys(key, b), 0, b, bp)
+    params, gains, x0 = _pad(params, p_ax, b, bp), _pad(gains, g_ax, b, bp), _pad(x0, x_ax, b, bp)
+    if sensor is not None:
+        sensor = _pad(sensor, s_ax, b, bp)
+    res = _rollout_batch_jit(cfg, controller, params, gains, x0, keys, sensor, disturbance, _AxesKey(axes))
+    return res if bp == b else jax.tree_util.tree_map(lambda v: v[:b], res)
 
 
 def _resolve_batch(params, gains, x0, sensor, gains_base, who: str):

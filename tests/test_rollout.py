@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import ripjax
+from ripjax.closed_loop import build
 from ripjax.controllers import Controller
 from ripjax.rollout import RolloutConfig, _rollout_jit, rollout, rollout_batch
 
@@ -104,6 +105,40 @@ def test_batch_over_params_x0_and_gains_equals_single_rollouts(qube2):
     for i in range(3):
         one = rollout(qube2._replace(m_p=float(masses[i])), ctrl, {"amp": gains["amp"][i], "freq": 1.0}, x0[i], cfg)
         np.testing.assert_allclose(np.asarray(batch.x_final[i]), np.asarray(one.x_final), rtol=1e-12, atol=1e-14)
+
+
+def test_odd_batch_is_padded_out_of_sight(qube2):
+    """A batch of 5 runs padded to a vector multiple; what comes back is exactly the 5
+    rollouts, each with its own noise key ``fold_in(key, i)``, trajectories included."""
+    cl = build("lqg", qube2, None, preset_name="qube2")
+    sensor = ripjax.Sensor(noise_std=jnp.array([1e-3, 1e-3]), counts_per_rev=jnp.asarray(2048.0))
+    cfg = RolloutConfig(duration=0.2, ctrl_every=2, save_every=5)
+    masses = jnp.linspace(0.02, 0.03, 5)
+    key = jax.random.key(7)
+    batch = rollout_batch(qube2._replace(m_p=masses), cl.controller, cl.gains, X_NEAR_UP, cfg, key=key, sensor=sensor)
+    assert batch.x_final.shape == (5, 4) and batch.trajectory.x.shape == (5, 20, 4)
+    assert batch.metrics.iae_alpha.shape == (5,)
+    for i in range(5):
+        one = rollout(qube2._replace(m_p=float(masses[i])), cl.controller, cl.gains, X_NEAR_UP, cfg,
+                      key=jax.random.fold_in(key, i), sensor=sensor)  # fmt: skip
+        np.testing.assert_allclose(np.asarray(batch.trajectory.x[i]), np.asarray(one.trajectory.x), rtol=1e-12, atol=1e-13)
+        assert float(batch.metrics.iae_alpha[i]) == pytest.approx(float(one.metrics.iae_alpha), rel=1e-12)
+
+
+def test_float32_state_sets_the_precision_of_float64_gains(qube2):
+    """A float32 x0 runs a float64 design (gains, sensor) in float32; without noise (whose
+    draws depend on the dtype) it stays close to float64."""
+    cl = build("lqg", qube2, None, preset_name="qube2")
+    sensor = ripjax.Sensor(noise_std=jnp.array([1e-3, 1e-3]), counts_per_rev=jnp.asarray(2048.0))
+    cfg = RolloutConfig(duration=0.5, ctrl_every=2)
+    x32 = X_NEAR_UP.astype(jnp.float32)
+    noisy = rollout(qube2, cl.controller, cl.gains, x32, cfg, sensor=sensor)
+    assert noisy.x_final.dtype == jnp.float32 and np.isfinite(float(noisy.metrics.iae_alpha))
+    r32 = rollout(qube2, cl.controller, cl.gains, x32, cfg)
+    r64 = rollout(qube2, cl.controller, cl.gains, X_NEAR_UP, cfg)
+    assert r32.metrics.iae_alpha.dtype == jnp.float32
+    assert float(r32.metrics.iae_alpha) == pytest.approx(float(r64.metrics.iae_alpha), rel=1e-4)
+    np.testing.assert_allclose(np.asarray(r32.x_final), np.asarray(r64.x_final), atol=1e-4)
 
 
 def test_batch_size_mismatch_is_refused(qube2):
