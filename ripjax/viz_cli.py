@@ -18,21 +18,22 @@ one, else ``qube2``.
   ``controller``, ``preset`` and ``best`` settings over ``closed_loop.toml``, the nominal
   plant and the fitness horizon and ``x0`` of ``run.json``), else fitness only;
 - ``summary.json`` (a ``ripjax sweep`` output): the samples ``best.npz``, ``median.npz``,
-  ``worst.npz`` (those present), labelled with ``summary["best"]["params"]`` etc. when
-  the summary has them;
+  ``worst.npz`` (those present), labelled with their rows of
+  ``summary["best_median_worst"]`` (:func:`sweep_sample`);
 - otherwise every ``*.npz`` trajectory in it, one entity tree each, named by file stem.
 
-The plant of a DIR: ``--preset``/``--params``, else a ``preset`` name or a full ``params``
-object in the JSON file, else ``qube2``. The recording goes to ``--out`` (default:
+The plant of a DIR: ``--preset``/``--params``, else the sweep's nominal plant
+(``summary["setup"]["nominal_plant"]``; each sample is drawn with its sampled fields over
+it), or a ``preset`` name or a full ``params`` object in the JSON file, else ``qube2``. The recording goes to ``--out`` (default:
 ``FILE.rrd`` beside the ``.npz``, or ``DIR/recording.rrd``). No viewer is opened unless
 ``--spawn`` is given.
 
-``--rerun``/``--spawn`` on other subcommands (``tune``, ``sweep``): register the options
-with :func:`add_recording_args`, then, after the run, ``path = recording_path(args)`` and,
-when it is not ``None``, :func:`ripjax.viz.record_tune` (the result dict and the best
-candidate's rollout) or :func:`ripjax.viz.record_sweep` (``{"best": sample, "median": ...,
-"worst": ...}``, picked with :func:`ripjax.viz.pick_best_median_worst`) with
-``spawn=args.spawn``.
+``--rerun``/``--spawn`` on other subcommands: :func:`add_recording_args` registers them;
+after the run, :func:`record_simulation` (``simulate``), :func:`record_tune_output`
+(``tune``: the output folder, as ``ripjax viz DIR`` records it) and
+:func:`record_sweep_output` (``sweep``: the re-simulated best, median and worst samples,
+:func:`ripjax.sweep.save_best_median_worst`) write the recording when one was asked for
+(:func:`recording_path`).
 
 Only the standard library is imported here at import time; rerun is imported when a
 recording is written.
@@ -225,7 +226,9 @@ def _cmd_viz(args) -> int:
         what = f"tuning run {how}"
     else:
         summary = _read_json(src / "summary.json") if (src / "summary.json").is_file() else None
-        p = _plant_for(args, summary)
+        setup = (summary or {}).get("setup")
+        nominal = setup.get("nominal_plant") if isinstance(setup, dict) else None
+        p = _plant_for(args, {"params": nominal} if isinstance(nominal, dict) else summary)
         if summary is not None:
             files = [(role, src / f"{role}.npz") for role in ("best", "median", "worst") if (src / f"{role}.npz").is_file()]
         else:

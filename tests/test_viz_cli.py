@@ -158,6 +158,23 @@ def test_sweep_rerun_records_the_best_median_and_worst_samples(capsys, tmp_path)
     assert {k for k in again if k.startswith("/world/")} == {k for k in rec if k.startswith("/world/")}
 
 
+def test_viz_of_a_sweep_folder_draws_the_sweeps_nominal_plant(capsys, tmp_path):
+    """Only the initial state varies here: every sample is drawn as the swept plant (rotpen),
+    which ``ripjax viz DIR`` reads from the summary, not the default preset."""
+    d = tmp_path / "sweep"
+    rc, out, err = _run(capsys, "sweep", "--preset", "rotpen", "--controller", "lqr", "--n", "16", "--duration", "0.2",
+                        "--out", d, "--no-progress", "--no-plot")  # fmt: skip
+    assert rc == 0, err
+    rc, out, err = _run(capsys, "viz", d)
+    assert rc == 0, err
+    rec = R.read_recording(d / "recording.rrd")
+    p = ripjax.preset("rotpen")
+    for role in ("best", "median", "worst"):
+        assert rec[f"/world/{role}/arm"]["static"]["Capsules3D:lengths"] == pytest.approx([p.l_a])
+        e_ref = rec[f"/plots/energy/E_ref/{role}"]["Scalars:scalars"]
+        assert e_ref[0] == pytest.approx(2 * p.m_p * p.g * p.l_1)
+
+
 def test_sweep_refuses_a_bad_recording_path_before_running(capsys, tmp_path):
     rc, out, err = _run(capsys, "sweep", "--controller", "lqr", "--n", "8", "--out", tmp_path / "o",
                         "--rerun", tmp_path / "rec.txt")  # fmt: skip
