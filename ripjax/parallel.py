@@ -49,7 +49,7 @@ from jax.sharding import Mesh, PartitionSpec
 
 from .controllers.base import Controller
 from .params import PlantParams
-from .rollout import ALIGN, RolloutConfig, RolloutResult, _pad
+from .rollout import ALIGN, RolloutConfig, RolloutResult
 from .sensors import Sensor
 
 # The rollout *module* (the package attribute ``ripjax.rollout`` is the function): the
@@ -254,11 +254,8 @@ def _prepare(
     per_chunk = -(-per_dev // n_chunks)
     per_chunk = -(-per_chunk // _ALIGN) * _ALIGN
     bp = n_dev * n_chunks * per_chunk
-    keys = _ro.batch_keys(key, b)
-    params, gains = _pad(params, p_ax, b, bp), _pad(gains, g_ax, b, bp)
-    x0, keys = _pad(x0, x_ax, b, bp), _pad(keys, 0, b, bp)
-    if sensor is not None:
-        sensor = _pad(sensor, s_ax, b, bp)
+    params, gains, x0, keys, sensor = _ro._pad_batch((p_ax, g_ax, x_ax, s_ax), b, bp, params, gains, x0,
+                                                     _ro.batch_keys(key, b), sensor)  # fmt: skip
     if mesh.devices.flat[0].platform != "cpu":
         vector_width = None
     axes = _ro._AxesKey((p_ax, g_ax, x_ax, s_ax))

@@ -424,6 +424,15 @@ def _pad(tree, axes_tree, b: int, bp: int):
     return ax_def.unflatten([pad(v) if a == 0 else v for v, a in zip(flat, flat_ax)])
 
 
+def _pad_batch(axes, b: int, bp: int, params, gains, x0, keys, sensor):
+    """``(params, gains, x0, keys, sensor)`` with their batched leaves (``axes``, as
+    :func:`_resolve_batch` returns them) padded from ``b`` to ``bp`` rollouts."""
+    p_ax, g_ax, x_ax, s_ax = axes
+    params, gains = _pad(params, p_ax, b, bp), _pad(gains, g_ax, b, bp)
+    x0, keys = _pad(x0, x_ax, b, bp), _pad(keys, 0, b, bp)
+    return params, gains, x0, keys, (None if sensor is None else _pad(sensor, s_ax, b, bp))
+
+
 def _cast_floating(tree, dtype):
     """Floating leaves of ``tree`` cast to ``dtype``; other leaves (integers, keys) as they are."""
 
@@ -493,12 +502,8 @@ def rollout_batch(
     """
     x0 = jnp.asarray(x0)
     axes, b = _resolve_batch(params, gains, x0, sensor, gains_base, "rollout_batch")
-    p_ax, g_ax, x_ax, s_ax = axes
     bp = -(-b // ALIGN) * ALIGN  # padded with copies of the last rollout, dropped below
-    keys = _pad(batch_keys(key, b), 0, b, bp)
-    params, gains, x0 = _pad(params, p_ax, b, bp), _pad(gains, g_ax, b, bp), _pad(x0, x_ax, b, bp)
-    if sensor is not None:
-        sensor = _pad(sensor, s_ax, b, bp)
+    params, gains, x0, keys, sensor = _pad_batch(axes, b, bp, params, gains, x0, batch_keys(key, b), sensor)
     res = _rollout_batch_jit(cfg, controller, params, gains, x0, keys, sensor, disturbance, _AxesKey(axes))
     return res if bp == b else jax.tree_util.tree_map(lambda v: v[:b], res)
 
