@@ -144,13 +144,18 @@ def _sample_setup(spec: ResolvedSpec, dtype, with_sensor: bool):
 
 
 def _one_sample(cfg, controller, spec: ResolvedSpec, dtype, with_sensor: bool):
-    """``one(idx, gains, base_sensor, key) -> outputs`` of the sample with global index ``idx``."""
+    """``one(idx, gains, base_sensor, key) -> outputs`` of the sample with global index ``idx``
+    (with ``cfg.save_every`` set, also its simulated ``plant`` and its ``result``, the
+    whole :class:`~ripjax.rollout.RolloutResult`)."""
     setup = _sample_setup(spec, dtype, with_sensor)
 
     def one(idx, gains, bsens, key):
         vals, ok, code, (plant, x0, k, sensor, disturbance) = setup(idx, bsens, key)
         res = simulate(cfg, controller, plant, gains, x0, k, sensor, disturbance)
-        return {"values": vals, "accepted": ok, "code": code, "metrics": res.metrics._asdict()}
+        out = {"values": vals, "accepted": ok, "code": code, "metrics": res.metrics._asdict()}
+        if cfg.save_every is not None:
+            out |= {"plant": plant, "result": res}
+        return out
 
     return one
 
