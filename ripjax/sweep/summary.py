@@ -9,8 +9,8 @@ It also picks three samples to look at (``summary["best_median_worst"]``, re-sim
 and recorded by ``ripjax sweep --rerun``): the **best** (the successful sample with the
 smallest ``iae_alpha``; the completed one with the smallest when none succeeded), the
 **median** (the completed sample whose ``iae_alpha`` is the lower median over the first
-``median_pool`` completed samples: exact for sweeps up to that size, an unbiased
-estimate's sample beyond) and the **worst** (the first of the worst samples: diverged,
+``median_pool`` completed samples: exact for sweeps up to that size, beyond it the
+median of that i.i.d. subsample) and the **worst** (the first of the worst samples: diverged,
 then failed, then the largest ``iae_alpha``). Ties go to the smaller index. "Completed"
 is accepted and not diverged.
 """
