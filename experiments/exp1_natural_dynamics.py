@@ -25,9 +25,7 @@ Run: ``python experiments/exp1_natural_dynamics.py`` (about 15 s on 2 cores).
 
 from __future__ import annotations
 
-import json
 import time
-from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -37,8 +35,8 @@ from ripjax.controllers.open_loop import open_loop
 from ripjax.rollout import RolloutConfig, rollout
 from ripjax.viz import as_trajectory, energy, upright_energy, wrap
 from ripjax.viz import figures as F
+from _results import OUT, write_results  # experiments/_results.py
 
-OUT = Path(__file__).resolve().parent.parent / "docs" / "results"
 TILT = np.deg2rad(15.66)
 X0 = [0.0, 0.0, np.pi + TILT, 0.0]
 DURATIONS = {"thesis": 60.0, "qube2": 10.0}  # the thesis plant falls with a 15 s time constant
@@ -136,10 +134,7 @@ def main() -> int:
                          "runs": {label: measures(p, tr) for label, tr in runs.items()}}  # fmt: skip
     wall = time.perf_counter() - t_start
     results["wall_s"] = wall
-    (OUT / "exp1_natural_dynamics.json").write_text(json.dumps(results, indent=1))
-    text = table(results)
-    (OUT / "exp1_natural_dynamics.md").write_text(text)
-    print(text)
+    write_results("exp1_natural_dynamics", results, table(results))
     print(f"experiment 1 done in {wall:.1f} s")
     return 0
 

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import json
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -39,8 +38,8 @@ import ripjax
 from ripjax.closed_loop import build
 from ripjax.rollout import RolloutConfig, rollout_batch
 from ripjax.viz import figures as F
+from _results import OUT, write_results  # experiments/_results.py
 
-OUT = Path(__file__).resolve().parent.parent / "docs" / "results"
 TILT = np.deg2rad(15.66)
 SENSOR = {"noise_std": [1e-3, 1e-3], "counts_per_rev": 2048.0}
 # four pendulum masses (at the nominal arm) and four arm masses (at the nominal pendulum) [kg]
@@ -191,10 +190,7 @@ def main() -> int:
     results = {preset: run(preset) for preset in MASSES}
     maps = success_maps()
     results["wall_s"] = time.perf_counter() - t0
-    (OUT / "exp2_alqg_vs_lqg.json").write_text(json.dumps(results, indent=1))
-    text = table(results, maps)
-    (OUT / "exp2_alqg_vs_lqg.md").write_text(text)
-    print(text)
+    write_results("exp2_alqg_vs_lqg", results, table(results, maps))
     print(f"experiment 2 done in {results['wall_s']:.1f} s")
     return 0
 

@@ -48,9 +48,9 @@ from ripjax.controllers.swingup import THESIS_PD
 from ripjax.rollout import RolloutConfig, rollout
 from ripjax.viz import as_trajectory, energy, upright_energy, wrap
 from ripjax.viz import figures as F
+from _results import OUT, write_results  # experiments/_results.py
 
 ROOT = Path(__file__).resolve().parent.parent
-OUT = ROOT / "docs" / "results"
 PRESETS = ("rotpen", "qube2")
 X0 = [0.0, 0.0, float(np.deg2rad(15.66)), 0.0]
 DURATION = 10.0
@@ -174,10 +174,7 @@ def main(argv=None) -> int:
         F.phase_portrait(runs, p, OUT / f"exp3_{preset}_phase", styles=STYLES,
                          title=f"{preset}: swing-up phase portraits, 10 s from α = 15.66°")  # fmt: skip
     results["wall_s"] = time.perf_counter() - t0
-    (OUT / "exp3_swingup_pd_vs_ebpd.json").write_text(json.dumps(results, indent=1))
-    text = table(results)
-    (OUT / "exp3_swingup_pd_vs_ebpd.md").write_text(text)
-    print(text)
+    write_results("exp3_swingup_pd_vs_ebpd", results, table(results))
     print(f"experiment 3 done in {results['wall_s']:.1f} s")
     return 0
 

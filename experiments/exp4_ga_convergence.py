@@ -25,7 +25,6 @@ Run: ``python experiments/exp4_ga_convergence.py`` (about 30 s on 2 cores).
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
@@ -40,8 +39,8 @@ from ripjax.closed_loop import build  # noqa: E402
 from ripjax.rollout import RolloutConfig, rollout  # noqa: E402
 from ripjax.viz import figures as F  # noqa: E402
 from tuning import FitnessConfig, GAConfig, Problem, space_preset, tune  # noqa: E402
+from _results import OUT, write_results  # noqa: E402  (experiments/_results.py)
 
-OUT = ROOT / "docs" / "results"
 PRESETS = ("rotpen", "qube2")
 CONTROLLER = "pd+lqr"
 THESIS_BEST, THESIS_MEAN = 1.49034, 1.65403
@@ -76,10 +75,7 @@ def main() -> int:
     OUT.mkdir(parents=True, exist_ok=True)
     results = {preset: run(preset) for preset in PRESETS}
     wall = time.perf_counter() - t0
-    (OUT / "exp4_ga_convergence.json").write_text(json.dumps({"runs": results, "wall_s": wall}, indent=1))
-    text = table(results)
-    (OUT / "exp4_ga_convergence.md").write_text(text)
-    print(text)
+    write_results("exp4_ga_convergence", {"runs": results, "wall_s": wall}, table(results))
     print(f"experiment 4 done in {wall:.1f} s")
     return 0
 

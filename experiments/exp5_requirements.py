@@ -27,9 +27,7 @@ Run: ``python experiments/exp5_requirements.py`` (about 40 s on 2 cores).
 
 from __future__ import annotations
 
-import json
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -40,8 +38,8 @@ from ripjax.closed_loop import build
 from ripjax.rollout import RolloutConfig, rollout, rollout_batch
 from ripjax.viz import as_trajectory, wrap
 from ripjax.viz import figures as F
+from _results import OUT, write_results  # experiments/_results.py
 
-OUT = Path(__file__).resolve().parent.parent / "docs" / "results"
 TILT = np.deg2rad(15.66)
 TOL_DEG = 4.0
 SWING_LIMIT = 2.0
@@ -139,10 +137,7 @@ def main() -> int:
         title="Swing-up + LQG: the requirement is upright within 2 s",
     )  # fmt: skip
     res["wall_s"] = time.perf_counter() - t0
-    (OUT / "exp5_requirements.json").write_text(json.dumps(res, indent=1))
-    text = checklist(res)
-    (OUT / "exp5_requirements.md").write_text(text)
-    print(text)
+    write_results("exp5_requirements", res, checklist(res))
     print(f"experiment 5 done in {res['wall_s']:.1f} s")
     return 0
 

@@ -14,9 +14,7 @@ Run: ``python experiments/l1_vs_lqg_masses.py`` (about a minute on 2 cores).
 
 from __future__ import annotations
 
-import json
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -25,8 +23,8 @@ import numpy as np
 import ripjax
 from ripjax.closed_loop import build
 from ripjax.rollout import RolloutConfig, rollout_batch
+from _results import write_results  # experiments/_results.py
 
-OUT = Path(__file__).resolve().parent.parent / "docs" / "results"
 N_ARM, N_PEND = 9, 9
 ARM = np.geomspace(0.06, 3.0, N_ARM)
 PEND = np.geomspace(0.005, 2.5, N_PEND)
@@ -116,11 +114,7 @@ def table(results: dict) -> str:
 
 def main() -> int:
     results = {pre: run(pre) for pre in ("qube2", "rotpen")}
-    OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / "l1_vs_lqg_masses.json").write_text(json.dumps(results, indent=1))
-    text = table(results)
-    (OUT / "l1_vs_lqg_masses.md").write_text(text)
-    print(text)
+    write_results("l1_vs_lqg_masses", results, table(results))
     return 0
 
 
