@@ -18,15 +18,21 @@ are :math:`M(\alpha)\,\ddot q = r(q, \dot q, \tau)` with
                         m_p l_a l_1 \cos\alpha & \hat J_p \end{bmatrix},
 
     r_1 = \tau - b_a\dot\theta - \hat J_p \sin 2\alpha\,\dot\theta\dot\alpha
-          + m_p l_a l_1 \sin\alpha\,\dot\alpha^2,
+          + m_p l_a l_1 \sin\alpha\,\dot\alpha^2 - c_a \tanh(\dot\theta/\omega_c),
 
     r_2 = \tau_p - b_p\dot\alpha + \tfrac12 \hat J_p \sin 2\alpha\,\dot\theta^2
-          - m_p g l_1 \sin\alpha,
+          - m_p g l_1 \sin\alpha - c_p \tanh(\dot\alpha/\omega_c),
 
 and the motor shaft torque (armature inductance neglected)
 
 .. math:: \tau = \eta_g K_g \eta_m k_t (V - K_g k_m \dot\theta) / R_m,
-          \quad V = \mathrm{clip}(u, -V_{max}, V_{max}).
+          \quad V = \mathrm{clip}(u + V_{off}, -V_{max}, V_{max}).
+
+The Coulomb terms (``c_a``, ``c_p``, smoothed by ``omega_c``) and the offset ``V_off``
+default to zero; they are added last, so that with zero values every result is bit for bit
+that of the ideal model. Energy balance (checked in the tests): with ``V = 0``,
+:math:`\dot E = -(b_a + K_\theta)\dot\theta^2 - b_p\dot\alpha^2
+- c_a\dot\theta\tanh(\dot\theta/\omega_c) - c_p\dot\alpha\tanh(\dot\alpha/\omega_c) + \tau_p\dot\alpha`.
 
 ``tau_p`` is an external disturbance torque on the pendulum hinge [N m].
 The 2x2 system is solved exactly (Cramer's rule; ``det M > 0`` for every physical
@@ -44,6 +50,7 @@ from .params import PlantParams
 
 __all__ = [
     "INPUTS",
+    "friction_torques",
     "motor_torque",
     "motor_gains",
     "mass_matrix",
@@ -76,10 +83,22 @@ def motor_gains(p: PlantParams):
 
 
 def motor_torque(p: PlantParams, voltage, theta_dot):
-    """Shaft torque [N m] for a commanded voltage [V], clipped to ``+-V_max`` first."""
+    """Shaft torque [N m] for a commanded voltage [V]: ``voltage + V_off`` clipped to ``+-V_max``."""
     k_u, k_th = motor_gains(p)
-    v = jnp.clip(voltage, -p.V_max, p.V_max)
+    v = jnp.clip(voltage + p.V_off, -p.V_max, p.V_max)
     return k_u * v - k_th * theta_dot
+
+
+def friction_torques(p: PlantParams, theta_dot, alpha_dot):
+    r"""Friction torques ``(shaft, hinge)`` [N m] that oppose the motion (positive values brake).
+
+    :math:`b_a\dot\theta + c_a\tanh(\dot\theta/\omega_c)` and
+    :math:`b_p\dot\alpha + c_p\tanh(\dot\alpha/\omega_c)`: viscous plus smoothed Coulomb.
+    """
+    return (
+        p.b_a * theta_dot + p.c_a * jnp.tanh(theta_dot / p.omega_c),
+        p.b_p * alpha_dot + p.c_p * jnp.tanh(alpha_dot / p.omega_c),
+    )
 
 
 def mass_matrix(p: PlantParams, alpha):
@@ -109,6 +128,8 @@ def _accelerations_sc(p: PlantParams, s, c, theta_dot, alpha_dot, tau, tau_p):
     m12 = k * c
     r1 = tau - p.b_a * theta_dot - j_hat * s2 * theta_dot * alpha_dot + k * s * alpha_dot**2
     r2 = tau_p - p.b_p * alpha_dot + 0.5 * j_hat * s2 * theta_dot**2 - p.m_p * p.g * p.l_1 * s
+    r1 = r1 - p.c_a * jnp.tanh(theta_dot / p.omega_c)  # Coulomb, last: exact no-op at c = 0
+    r2 = r2 - p.c_p * jnp.tanh(alpha_dot / p.omega_c)
     det = m11 * j_hat - m12 * m12
     theta_ddot = (j_hat * r1 - m12 * r2) / det
     alpha_ddot = (m11 * r2 - m12 * r1) / det

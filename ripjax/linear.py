@@ -32,6 +32,7 @@ from .params import PlantParams
 
 __all__ = [
     "EQUILIBRIA",
+    "smooth_model",
     "LinearModel",
     "equilibrium",
     "linearize",
@@ -77,11 +78,23 @@ def equilibrium(which) -> np.ndarray:
     return x
 
 
+def smooth_model(p: PlantParams) -> PlantParams:
+    """``p`` without Coulomb friction, voltage offset and input delay: the model designs use.
+
+    The smoothed Coulomb term's slope at zero velocity, ``c / omega_c``, is an artefact of
+    the smoothing (a true dry friction has no linear part), an offset moves the
+    equilibrium, and a delay is not a finite-dimensional state.
+    """
+    return p._replace(c_p=0.0, c_a=0.0, V_off=0.0, delay=0.0)
+
+
 def linearize(p: PlantParams, at="upright", input: str = "voltage") -> LinearModel:
     """Jacobian linearization of the plant at ``at`` (name or state) with ``u = 0``.
 
-    Always float64. ``input="torque"`` linearizes with the shaft torque as input.
+    Always float64. ``input="torque"`` linearizes with the shaft torque as input. The
+    plant's Coulomb friction, voltage offset and delay are left out (:func:`smooth_model`).
     """
+    p = smooth_model(p)
     x_eq = equilibrium(at)
     if input not in ("voltage", "torque"):
         raise ValueError(f"input must be 'voltage' or 'torque', got {input!r}")

@@ -31,6 +31,24 @@ efficiency [-], ``V_max`` amplifier limit [V]: the applied voltage is clipped to
 ``[-V_max, V_max]``.
 
 ``g`` gravitational acceleration [m/s^2].
+
+Effects that real rigs show (all default to zero, which leaves the ideal model above
+unchanged bit for bit):
+
+``c_p``, ``c_a``  Coulomb friction torque at the hinge and at the shaft [N m], in the smooth
+         form ``c tanh(omega / omega_c)`` so that gradients exist
+``omega_c``  the Coulomb smoothing velocity [rad/s] (default 0.05: the friction torque is
+         76 % of ``c`` at 0.05 rad/s and 99.9 % at 0.2 rad/s; a smaller value is closer to
+         a true sign but stiffer: RK4 at step ``h`` needs ``c h / (omega_c J) < ~2``)
+``V_off``  voltage offset [V] added to the commanded voltage before the amplifier's clip:
+         the motor sees ``clip(u + V_off, -V_max, V_max)``
+``delay``  input delay [s], ``0 <= delay <= one controller sample``: a new command reaches
+         the motor ``delay`` seconds after its sample instant; until then the previous
+         command is held (see :func:`ripjax.integrate.delayed_input`)
+
+:func:`ripjax.linear.linearize` and the controller designs use the smooth model without
+these (Coulomb friction's slope ``c / omega_c`` at zero velocity is an artefact of the
+smoothing, an offset moves the equilibrium, a delay is not a finite-dimensional state).
 """
 
 from __future__ import annotations
@@ -86,9 +104,17 @@ class PlantParams(NamedTuple):
     V_max: Any
     # environment
     g: Any
+    # effects of real rigs (defaults: the ideal model)
+    c_p: Any = 0.0
+    c_a: Any = 0.0
+    omega_c: Any = 0.05
+    V_off: Any = 0.0
+    delay: Any = 0.0
 
 
 FIELDS: tuple[str, ...] = PlantParams._fields
+# Fields that may be left out of a parameter file (then they take these defaults).
+OPTIONAL: dict[str, float] = dict(PlantParams._field_defaults)
 
 # Physical rules, one per field: (predicate on the value, text of the rule).
 _POSITIVE = (lambda v: v > 0, "must be > 0")
@@ -112,6 +138,11 @@ _RULES: dict[str, tuple[Callable[[float], bool], str]] = {
     "eta_g": _EFFICIENCY,
     "V_max": _POSITIVE,
     "g": _POSITIVE,
+    "c_p": _NONNEG,
+    "c_a": _NONNEG,
+    "omega_c": _POSITIVE,
+    "V_off": (lambda v: abs(v) <= 1e3, "must be in [-1000, 1000] V"),
+    "delay": (lambda v: 0 <= v <= 1.0, "must be in [0, 1] s"),
 }
 
 
@@ -127,9 +158,10 @@ def validate_params(values: Mapping[str, Any], *, source: str = "parameters") ->
         raise ParamsError(
             f"{source}: unknown field {unknown[0]!r}; allowed fields: {', '.join(FIELDS)}"
         )
+    values = {**OPTIONAL, **values}
     missing = [f for f in FIELDS if f not in values]
     if missing:
-        raise ParamsError(f"{source}: missing field {missing[0]!r} (all of {', '.join(FIELDS)} are required)")
+        raise ParamsError(f"{source}: missing field {missing[0]!r} (all of {', '.join(f for f in FIELDS if f not in OPTIONAL)} are required)")
     clean: dict[str, float] = {}
     for name in FIELDS:
         raw = values[name]

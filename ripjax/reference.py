@@ -24,7 +24,7 @@ def deriv_numpy(p: PlantParams, x: np.ndarray, v: np.ndarray | float, tau_p: flo
     th_d, al, al_d = x[..., 1], x[..., 2], x[..., 3]
     sa, ca = np.sin(al), np.cos(al)
     jh = p.J_p + p.m_p * p.l_1**2
-    v = np.clip(v, -p.V_max, p.V_max)
+    v = np.clip(np.asarray(v) + p.V_off, -p.V_max, p.V_max)
     tau = p.eta_g * p.K_g * p.eta_m * p.k_t * (v - p.K_g * p.k_m * th_d) / p.R_m
     m = np.empty(x.shape[:-1] + (2, 2))
     m[..., 0, 0] = p.J_a + p.m_p * p.l_a**2 + jh * sa**2
@@ -33,8 +33,9 @@ def deriv_numpy(p: PlantParams, x: np.ndarray, v: np.ndarray | float, tau_p: flo
     rhs = np.empty(x.shape[:-1] + (2,))
     rhs[..., 0] = (
         tau - p.b_a * th_d - 2.0 * jh * sa * ca * th_d * al_d + p.m_p * p.l_a * p.l_1 * sa * al_d**2
-    )
+    ) - p.c_a * np.tanh(th_d / p.omega_c)
     rhs[..., 1] = tau_p - p.b_p * al_d + jh * sa * ca * th_d**2 - p.m_p * p.g * p.l_1 * sa
+    rhs[..., 1] -= p.c_p * np.tanh(al_d / p.omega_c)
     qdd = np.linalg.solve(m, rhs[..., None])[..., 0]
     out = np.empty_like(x)
     out[..., 0] = th_d

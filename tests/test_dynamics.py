@@ -120,3 +120,66 @@ def test_wrap_angle():
     w = np.asarray(dynamics.wrap_angle(a))
     assert np.all(w >= -np.pi) and np.all(w < np.pi)
     np.testing.assert_allclose(np.sin(w), np.sin(np.asarray(a)), atol=1e-12)
+
+
+# --- effects of real rigs: Coulomb friction, voltage offset ---------------------------
+def _rig(p):
+    return p._replace(c_a=2e-3, c_p=1e-4, omega_c=0.03, V_off=0.3)
+
+
+def test_rig_effects_match_numpy_reference(any_preset, rng):
+    p = _rig(any_preset)
+    x = rng.uniform([-3, -20, -7, -30], [3, 20, 7, 30], size=(200, 4))
+    x[:20, 1] = rng.uniform(-0.05, 0.05, 20)  # inside the Coulomb smoothing band
+    v = rng.uniform(-15, 15, size=200)
+    ours = np.asarray(dynamics.vector_field(p, jnp.asarray(x), jnp.asarray(v)))
+    np.testing.assert_allclose(ours, deriv_numpy(p, x, v), rtol=1e-10, atol=1e-10)
+
+
+def test_energy_balance_with_coulomb_friction_and_offset(any_preset, rng):
+    """dE/dt along the vector field equals the power of every non-conservative torque:
+    motor (offset voltage, back-EMF), viscous and Coulomb friction, hinge disturbance."""
+    p = _rig(any_preset)
+    x = jnp.asarray(rng.uniform([-3, -5, -7, -8], [3, 5, 7, 8], size=(64, 4)))
+    v = jnp.asarray(rng.uniform(-3, 3, size=64))
+    tau_p = jnp.asarray(rng.normal(0, 0.01, 64))
+    de = jax.vmap(lambda xi, vi, ti: jax.grad(lambda y: ripjax.total_energy(p, y))(xi)
+                  @ dynamics.vector_field(p, xi, vi, ti))(x, v, tau_p)
+    td, ad = x[:, 1], x[:, 3]
+    k_u, k_th = dynamics.motor_gains(p)
+    power = ((k_u * (v + p.V_off) - k_th * td) * td - p.b_a * td**2 - p.b_p * ad**2
+             - p.c_a * td * jnp.tanh(td / p.omega_c) - p.c_p * ad * jnp.tanh(ad / p.omega_c) + tau_p * ad)
+    np.testing.assert_allclose(np.asarray(de), np.asarray(power), rtol=1e-9, atol=1e-12)
+
+
+def test_coulomb_friction_decays_the_swing_linearly(qube2):
+    """A pendulum on a locked arm with dry friction only loses the same amplitude every half
+    swing, 2 c / (m_p g l_1) (small angles), instead of the viscous geometric decay."""
+    c = 2e-5
+    p = qube2._replace(b_p=0.0, c_p=c, omega_c=1e-4, J_a=1e6)  # J_a: the arm does not move
+    dt, n = 2e-5, 60000  # 1.2 s, about 2 periods
+    step = jax.jit(lambda xs: ripjax.rk4_step(p, xs, 0.0, 0.0, dt, "torque"))
+
+    def run(xs, _):
+        xs = step(xs)
+        return xs, xs[2]
+
+    _, alpha = jax.lax.scan(run, (0.0, 0.0, 0.1, 0.0), None, length=n)
+    a = np.asarray(alpha)
+    ext = [abs(a[i]) for i in range(1, n - 1) if (a[i] - a[i - 1]) * (a[i + 1] - a[i]) < 0]
+    dec = -np.diff([0.1] + ext)
+    expected = 2 * c / (p.m_p * p.g * p.l_1)
+    assert len(dec) >= 3
+    np.testing.assert_allclose(dec, expected, rtol=0.02)
+
+
+def test_zero_rig_effects_are_the_ideal_model(any_preset, rng):
+    """With the new fields at their defaults the vector field equals the one computed with
+    the Coulomb and offset terms removed by hand (the ideal model of the derivation)."""
+    p = any_preset
+    assert (p.c_a, p.c_p, p.V_off, p.delay) == (0.0, 0.0, 0.0, 0.0)
+    x = rng.uniform([-3, -20, -7, -30], [3, 20, 7, 30], size=(100, 4))
+    v = rng.uniform(-15, 15, size=100)
+    ideal = deriv_numpy(p._replace(omega_c=1.0), x, v)  # c = 0: omega_c must not matter
+    ours = np.asarray(dynamics.vector_field(p._replace(omega_c=1e-9), jnp.asarray(x), jnp.asarray(v)))
+    np.testing.assert_allclose(ours, ideal, rtol=1e-10, atol=1e-10)

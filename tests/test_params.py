@@ -1,4 +1,5 @@
 import json
+import re
 import math
 
 import pytest
@@ -84,3 +85,15 @@ def test_bad_file(tmp_path):
 def test_unknown_preset():
     with pytest.raises(ParamsError, match="unknown preset 'nope'"):
         ripjax.preset("nope")
+
+
+def test_rig_effect_fields_are_optional_and_validated(qube2):
+    d = params_to_dict(qube2)
+    for f in ("c_p", "c_a", "omega_c", "V_off", "delay"):
+        d.pop(f)
+    p = validate_params(d)  # a parameter file written before these fields still loads
+    assert (p.c_p, p.c_a, p.V_off, p.delay) == (0.0, 0.0, 0.0, 0.0) and p.omega_c > 0
+    for field, bad, words in [("c_p", -1e-3, ">= 0"), ("omega_c", 0.0, "> 0"), ("delay", -0.001, "[0, 1] s"),
+                              ("V_off", 1e4, "[-1000, 1000]")]:
+        with pytest.raises(ParamsError, match=rf"'{field}'.*{re.escape(words)}"):
+            validate_params({**d, field: bad})
