@@ -31,7 +31,7 @@ from .dynamics import _accelerations_sc, motor_torque
 from .fastmath import sincos
 from .params import PlantParams
 
-__all__ = ["rk4_step", "derivative", "state_to_tuple", "state_from_tuple"]
+__all__ = ["rk4_step", "derivative", "delayed_input", "state_to_tuple", "state_from_tuple"]
 
 
 def state_to_tuple(x):
@@ -69,3 +69,22 @@ def rk4_step(p: PlantParams, xs, u, tau_p, h, input: str = "voltage"):
     return tuple(
         xi + (h / 6.0) * (a + 2.0 * b + 2.0 * c + d) for xi, a, b, c, d in zip(xs, k1, k2, k3, k4)
     )
+
+
+def delayed_input(u_prev, u_new, j, h, delay):
+    r"""The input held over plant step ``j`` of a sample when commands arrive ``delay`` late.
+
+    A command issued at the sample instant reaches the plant ``delay`` [s] later; before
+    that the previous command ``u_prev`` still acts. Plant step ``j`` covers
+    ``[j h, (j + 1) h)`` after the sample instant and is given the mean of the delayed
+    input over it:
+
+    .. math:: u_j = f_j u_{prev} + (1 - f_j) u_{new}, \quad
+              f_j = \mathrm{clip}\big((d - j h) / h, 0, 1\big).
+
+    A delay of a whole number of plant steps is exactly that many steps of the old input; a
+    fraction of a step is its time average (differentiable in ``d``, which the identifier
+    uses). ``delay = 0`` gives ``u_new`` exactly; a delay beyond the sample is one sample.
+    """
+    f = jnp.clip((delay - j * h) / h, 0.0, 1.0)
+    return f * u_prev + (1.0 - f) * u_new
