@@ -43,6 +43,19 @@ grid           ``values`` (list), or ``low``,         full factorial over all gr
                ``high``, ``num`` [, ``log``]          (below)
 =============  =====================================  =======================================
 
+**Joint normal.** A ``[mvnormal]`` table draws several plant fields together, as
+``ripjax identify`` leaves them uncertain (its ``posterior.toml``)::
+
+    [mvnormal]
+    fields = ["J_p", "b_p", "c_p"]
+    log = [true, true, false]      # log-normal fields: mean and cov are of ln(value)
+    mean = [-10.13, -9.21, 2.0e-5]
+    cov = [[1e-4, 2e-5, 0.0], [2e-5, 4e-2, 0.0], [0.0, 0.0, 1e-11]]
+
+``z = mean + L e`` with ``L L^T = cov`` (positive definite) and ``e ~ N(0, I)`` drawn once
+per sample with the key of ``"mvnormal." + fields[0]``; a field may not be given in
+``[plant]`` as well. Draws that break a field's rule (a negative friction) are rejected.
+
 **Grids.** All ``grid`` entries together span ``G`` cells (the product of their sizes,
 C order: the last entry in canonical order varies fastest). Sample ``i`` takes cell
 ``i mod G``; the other entries are drawn independently per sample. With only grid
@@ -97,6 +110,9 @@ __all__ = [
     "Relative",
     "Choice",
     "Grid",
+    "MVNormal",
+    "Joint",
+    "mvnormal_toml",
     "DistSpec",
     "ResolvedSpec",
     "parse_dist",
@@ -222,8 +238,44 @@ class Grid:
     kind = "grid"
 
 
+@dataclasses.dataclass(frozen=True)
+class MVNormal:
+    """A joint normal over plant fields (the ``[mvnormal]`` table): ``z = mean + L e``,
+    ``e ~ N(0, I)``, ``L L^T = cov``; a field's value is ``exp(z)`` where ``log`` is true
+    (a log-normal: ``mean`` and ``cov`` are of ``ln value``), else ``z``. ``ripjax identify``
+    writes its fit's posterior in this form."""
+
+    fields: tuple[str, ...]
+    log: tuple[bool, ...]
+    mean: tuple[float, ...]
+    chol: tuple[tuple[float, ...], ...]
+    kind = "mvnormal"
+
+    def sample_all(self, key) -> dict:
+        e = jax.random.normal(key, (len(self.fields),), jnp.float64)
+        z = jnp.asarray(self.mean, jnp.float64) + jnp.asarray(self.chol, jnp.float64) @ e
+        return {f"plant.{f}": (jnp.exp(z[i]) if lg else z[i]) for i, (f, lg) in enumerate(zip(self.fields, self.log))}
+
+
+@dataclasses.dataclass(frozen=True)
+class Joint:
+    """One field's share of a :class:`MVNormal` (the entry that the field's column names)."""
+
+    joint: MVNormal
+    index: int
+    kind = "joint"
+
+    def marginal(self):
+        i = self.index
+        sd = math.sqrt(sum(c * c for c in self.joint.chol[i]))
+        m = self.joint.mean[i]
+        return LogNormal(math.exp(m), sd) if self.joint.log[i] else Normal(m, sd)
+
+
 def describe(d) -> dict:
     """The distribution as a plain dict (for summaries)."""
+    if isinstance(d, Joint):
+        return {"dist": "mvnormal", "marginal": describe(d.marginal()), "fields": list(d.joint.fields)}
     out = {"dist": d.kind}
     for f in dataclasses.fields(d):
         v = getattr(d, f.name)
@@ -232,11 +284,15 @@ def describe(d) -> dict:
 
 
 def is_log_scale(d) -> bool:
+    if isinstance(d, Joint):
+        return d.joint.log[d.index]
     return isinstance(d, (LogUniform, LogNormal))
 
 
 def support(d) -> tuple[float, float] | None:
     """Range used to bin a continuous distribution (None for discrete or fixed ones)."""
+    if isinstance(d, Joint):
+        d = d.marginal()
     if isinstance(d, (Uniform, LogUniform)):
         return d.low, d.high
     if isinstance(d, Normal):
@@ -363,6 +419,59 @@ def _parse_entry(name: str, raw, source: str):
     return Grid(tuple(float(v) for v in vals))
 
 
+def _parse_mvnormal(table, source: str) -> MVNormal:
+    where = f"{source}: [mvnormal]"
+    if not isinstance(table, Mapping):
+        raise DistributionError(f"{where} must be a table with fields, log, mean, cov")
+    keys = {"fields", "log", "mean", "cov"}
+    unknown = sorted(set(table) - keys)
+    if unknown:
+        raise DistributionError(f"{where}: unknown key {unknown[0]!r}; allowed: {', '.join(sorted(keys))}")
+    missing = sorted(keys - set(table))
+    if missing:
+        raise DistributionError(f"{where}: missing key {missing[0]!r}")
+    fields = table["fields"]
+    if not isinstance(fields, list) or not fields or not all(isinstance(f, str) for f in fields):
+        raise DistributionError(f"{where}: fields must be a non-empty list of plant field names")
+    for f in fields:
+        if f not in FIELDS:
+            raise DistributionError(f"{where}: unknown plant field {f!r}; allowed: {', '.join(FIELDS)}")
+    if len(set(fields)) != len(fields):
+        raise DistributionError(f"{where}: a field is listed twice")
+    n = len(fields)
+    log = table["log"]
+    if not isinstance(log, list) or len(log) != n or not all(isinstance(v, bool) for v in log):
+        raise DistributionError(f"{where}: log must be a list of {n} true/false values, one per field")
+    mean = table["mean"]
+    if not isinstance(mean, list) or len(mean) != n:
+        raise DistributionError(f"{where}: mean must be a list of {n} numbers, one per field")
+    mean = [_num(where, "mean", v) for v in mean]
+    cov = table["cov"]
+    if not isinstance(cov, list) or len(cov) != n or not all(isinstance(r, list) and len(r) == n for r in cov):
+        raise DistributionError(f"{where}: cov must be a {n} x {n} list of lists")
+    c = np.array([[_num(where, "cov", v) for v in r] for r in cov])
+    if not np.allclose(c, c.T, rtol=1e-9, atol=0):
+        raise DistributionError(f"{where}: cov must be symmetric")
+    try:
+        chol = np.linalg.cholesky(c)
+    except np.linalg.LinAlgError:
+        raise DistributionError(f"{where}: cov must be positive definite") from None
+    return MVNormal(tuple(fields), tuple(log), tuple(mean), tuple(tuple(float(v) for v in r) for r in chol))
+
+
+def mvnormal_toml(fields, log, mean, cov) -> str:
+    """The ``[mvnormal]`` table as TOML text (numbers to 17 significant digits)."""
+    f = lambda v: repr(float(v))  # noqa: E731
+    rows = ",\n  ".join("[" + ", ".join(f(v) for v in r) + "]" for r in np.asarray(cov))
+    return (
+        "[mvnormal]\n"
+        f"fields = [{', '.join(repr(str(x)).replace(chr(39), chr(34)) for x in fields)}]\n"
+        f"log = [{', '.join('true' if x else 'false' for x in log)}]\n"
+        f"mean = [{', '.join(f(v) for v in mean)}]\n"
+        f"cov = [\n  {rows},\n]\n"
+    )
+
+
 def parse_dist(data: Mapping[str, Any], *, source: str = "distributions", _depth: int = 0) -> DistSpec:
     """A :class:`DistSpec` from a parsed TOML mapping (see the module docstring)."""
     if not isinstance(data, Mapping):
@@ -378,6 +487,13 @@ def parse_dist(data: Mapping[str, Any], *, source: str = "distributions", _depth
     for section, table in data.items():
         if section == "extends":
             continue
+        if section == "mvnormal":
+            mv = _parse_mvnormal(table, source)
+            for i, f in enumerate(mv.fields):
+                if f"plant.{f}" in entries and not isinstance(entries[f"plant.{f}"], Joint):
+                    raise DistributionError(f"{source}: plant.{f} is given in [plant] and in [mvnormal]; give it once")
+                entries[f"plant.{f}"] = Joint(mv, i)
+            continue
         if section not in SECTIONS:
             if section in FIELDS:
                 raise DistributionError(
@@ -390,6 +506,8 @@ def parse_dist(data: Mapping[str, Any], *, source: str = "distributions", _depth
             raise DistributionError(f"{source}: [{section}] must be a table of NAME = number or {{ dist = ... }}")
         for field, raw in table.items():
             name = f"{section}.{field}"
+            if isinstance(entries.get(name), Joint):
+                raise DistributionError(f"{source}: {name} is given in [plant] and in [mvnormal]; give it once")
             if field not in SECTIONS[section]:
                 raise DistributionError(
                     f"{source}: unknown field {name!r}; allowed in [{section}]: {', '.join(SECTIONS[section])}"
@@ -578,9 +696,14 @@ class ResolvedSpec:
                 m = len(d.values)
                 vals[name] = jnp.asarray(d.values, jnp.float64)[cell % m]
                 cell = cell // m
+        joints = {}
         for name, d in self.entries:
-            if not isinstance(d, Grid):
+            if isinstance(d, Joint):
+                joints.setdefault(d.joint, None)
+            elif not isinstance(d, Grid):
                 vals[name] = d.sample(jax.random.fold_in(k, variable_key(name)))
+        for mv in joints:  # one draw per joint normal, keyed by its first field
+            vals.update(mv.sample_all(jax.random.fold_in(k, variable_key("mvnormal." + mv.fields[0]))))
         plant = self.plant(vals)
         for name in self.derived:
             vals[name] = getattr(plant, name.split(".", 1)[1])
@@ -655,5 +778,7 @@ _VECTOR_RULES = {
     "must be > 0": lambda v: v > 0,
     "must be >= 0": lambda v: v >= 0,
     "must be in (0, 1]": lambda v: (v > 0) & (v <= 1),
+    "must be in [-1000, 1000] V": lambda v: jnp.abs(v) <= 1e3,
+    "must be in [0, 1] s": lambda v: (v >= 0) & (v <= 1),
 }
 assert {r for _, r in _RULES.values()} <= set(_VECTOR_RULES), "a params rule has no vectorized form"

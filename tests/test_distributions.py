@@ -2,6 +2,7 @@
 geometry rule, and the vectorized rejection rules against ripjax.params.validate_params."""
 
 import math
+import re
 
 import jax
 import jax.numpy as jnp
@@ -233,3 +234,42 @@ def test_negative_masses_are_rejected_not_clipped():
     np.testing.assert_array_equal(ok, ~neg)
     assert set(np.asarray(rs.rules(), dtype=object)[code[~ok]]) == {"plant.m_p must be > 0"}
     assert v["plant.m_p"].min() < 0  # the values are kept as drawn
+
+
+def test_mvnormal_draws_have_the_file_s_mean_and_covariance(tmp_path):
+    """Samples of a [mvnormal] table: ln of log fields and the linear fields jointly normal
+    with the given mean and covariance (checked on 20 000 draws), other entries untouched."""
+    from ripjax.distributions import load_dist, mvnormal_toml
+
+    mean = [np.log(4e-5), np.log(2e-5), 3e-5]
+    sd = np.array([0.02, 0.3, 1e-5])
+    corr = np.array([[1.0, 0.6, -0.3], [0.6, 1.0, 0.2], [-0.3, 0.2, 1.0]])
+    cov = corr * np.outer(sd, sd)
+    f = tmp_path / "post.toml"
+    f.write_text(mvnormal_toml(["J_p", "b_p", "c_p"], [True, True, False], mean, cov)
+                 + '\n[plant]\nm_p = { dist = "uniform", low = 0.02, high = 0.03 }\n')
+    spec = load_dist(f).resolve(ripjax.preset("qube2"))
+    n = 20000
+    key = jax.random.key(3)
+    vals = jax.jit(jax.vmap(lambda i: spec.sample(jax.random.fold_in(key, i), i)))(jnp.arange(n))
+    z = np.stack([np.log(vals["plant.J_p"]), np.log(vals["plant.b_p"]), np.asarray(vals["plant.c_p"])], axis=1)
+    se = sd / np.sqrt(n)
+    assert np.all(np.abs(z.mean(0) - mean) < 5 * se)
+    np.testing.assert_allclose(np.corrcoef(z.T), corr, atol=0.03)
+    np.testing.assert_allclose(z.std(0), sd, rtol=0.03)
+    assert abs(np.corrcoef(z[:, 0], np.asarray(vals["plant.m_p"]))[0, 1]) < 0.03  # independent entry
+
+
+@pytest.mark.parametrize("table, words", [
+    ('fields = ["J_p"]\nlog = [true]\nmean = [1.0]\ncov = [[-1.0]]', "positive definite"),
+    ('fields = ["J_q"]\nlog = [true]\nmean = [1.0]\ncov = [[1.0]]', "unknown plant field 'J_q'"),
+    ('fields = ["J_p", "b_p"]\nlog = [true]\nmean = [1.0, 1.0]\ncov = [[1.0, 0], [0, 1.0]]', "log must be a list of 2"),
+    ('fields = ["J_p"]\nlog = [true]\nmean = [1.0]', "missing key 'cov'"),
+])
+def test_mvnormal_refusals_name_the_key(tmp_path, table, words):
+    from ripjax.distributions import DistributionError, load_dist
+
+    f = tmp_path / "bad.toml"
+    f.write_text("[mvnormal]\n" + table + "\n")
+    with pytest.raises(DistributionError, match=re.escape(words)):
+        load_dist(f)

@@ -20,16 +20,22 @@ by eliminating the 4x4 blocks (a Schur complement): one small dense solve in ``z
 logs at 100 ms segments). The per-segment Jacobians come from one jitted, vmapped
 ``jax.jacfwd``; the few dozen iterations run on the host.
 
-Uncertainty. With :math:`B = H_{zz} - \sum_s H_{zx_s} H_{x_s x_s}^{-1} H_{x_s z}` (the
-Gauss-Newton information of ``z`` with the initial states profiled out) and the per-segment
-profile scores :math:`u_s = g_{z,s} - H_{zx_s} H_{x_s x_s}^{-1} g_{x_s}`, the reported
-covariance is the segment-clustered sandwich
+Uncertainty. Two estimates of the covariance of ``z``, both with the initial states
+profiled out (:math:`B = H_{zz} - \sum_s H_{zx_s} H_{x_s x_s}^{-1} H_{x_s z}`):
 
-.. math:: \mathrm{Cov}(z) = B^{-1} \Big(\tfrac{S}{S-1} \sum_s u_s u_s^T\Big) B^{-1},
+- model-based (Huber 1981), right when residuals are independent:
+  :math:`\mathrm{Cov}_m = \frac{\sum \psi(r)^2 / (N - p)}{(\overline{\psi'(r)})^2} B_1^{-1}`,
+  with :math:`B_1` from unweighted residuals;
+- segment-clustered sandwich, right when residuals within a segment are correlated (model
+  error, quantization of a slow signal): with the bread :math:`B_{\psi'}` (the robust
+  cost's Gauss-Newton Hessian) and the per-segment profile scores
+  :math:`u_s = g_{z,s} - H_{zx_s} H_{x_s x_s}^{-1} g_{x_s}`,
+  :math:`\mathrm{Cov}_s = B_{\psi'}^{-1} \big(\tfrac{S}{S-1} \sum_s u_s u_s^T\big) B_{\psi'}^{-1}`.
 
-which stays honest when residuals within a segment are correlated (model error,
-quantization of a slow signal), unlike the textbook :math:`s^2 B^{-1}` (also reported, as
-``cov_gn``).
+The reported covariance is the smallest one that bounds both in every direction
+(:func:`loewner_max`): the sandwich is noisy with few segments, the model-based one
+optimistic under model error, and neither is allowed to make an interval narrower than
+the other does.
 """
 
 from __future__ import annotations
@@ -76,8 +82,9 @@ class FitResult(NamedTuple):
     z: np.ndarray
     params: PlantParams
     x0: np.ndarray  # (S, 4) fitted initial states
-    cov_z: np.ndarray  # cluster-robust (sandwich)
-    cov_z_gn: np.ndarray  # Gauss-Newton s^2 B^-1
+    cov_z: np.ndarray  # reported: bounds both below in every direction
+    cov_z_model: np.ndarray  # Huber's asymptotic covariance (independent residuals)
+    cov_z_sandwich: np.ndarray  # segment-clustered sandwich
     sigma: np.ndarray  # (2,) final noise scale [rad]
     cost: float
     n_iter: int
@@ -177,31 +184,19 @@ def _programs(static: tuple, ts: float, n_sub: int):
         return w, rho
 
     @jax.jit
-    def cost(base, z, X, V, Y, sigma, c):
+    def cost(base, z, X, V, Y, sigma, c):  # noqa: D401 - the robust cost only
         r = jax.vmap(resid, in_axes=(None, None, 0, 0, 0, None))(base, z, X, V, Y, sigma)
         r = jnp.where(jnp.isfinite(r), r, 1e6)
         return jnp.sum(huber(r, c)[1])
 
     @jax.jit
-    def linear(base, z, X, V, Y, sigma, c):
+    def linear(base, z, X, V, Y, sigma):
         def one(x0, v, y):
             r = resid(base, z, x0, v, y, sigma)
             jz, jx = jax.jacfwd(resid, argnums=(1, 2))(base, z, x0, v, y, sigma)
             return r, jz, jx
 
-        r, jz, jx = jax.vmap(one)(X, V, Y)
-        w, rho = huber(r, c)
-        wr = w * r
-        return dict(
-            cost=jnp.sum(rho),
-            r=r,
-            w=w,
-            gz=jnp.einsum("smk,sm->sk", jz, wr),
-            gx=jnp.einsum("smj,sm->sj", jx, wr),
-            hzz=jnp.einsum("smk,sm,sml->kl", jz, w, jz),
-            hzx=jnp.einsum("smk,sm,smj->skj", jz, w, jx),
-            hxx=jnp.einsum("smi,sm,smj->sij", jx, w, jx),
-        )
+        return jax.vmap(one)(X, V, Y)
 
     @jax.jit
     def predict(base, z, X, V):
@@ -225,6 +220,35 @@ def initial_states(seg: Segments, ts: float, n_fit: int = 8) -> np.ndarray:
     x0[:, 0], x0[:, 2] = coef[0, :, 0], coef[0, :, 1]
     x0[:, 1], x0[:, 3] = coef[1, :, 0] / ts, coef[1, :, 1] / ts
     return x0
+
+
+def _huber_np(r, c):
+    a = np.abs(r)
+    inside = a <= c
+    w = np.where(inside, 1.0, c / np.maximum(a, 1e-300))
+    rho = np.where(inside, 0.5 * r * r, c * a - 0.5 * c * c)
+    return w, rho, inside.astype(np.float64)
+
+
+def _blocks(r, jz, jx, w):
+    """Weighted normal-equation blocks and per-segment gradients (NumPy)."""
+    wr = w * r
+    return dict(
+        r=r, w=w,
+        gz=np.einsum("smk,sm->sk", jz, wr),
+        gx=np.einsum("smj,sm->sj", jx, wr),
+        hzz=np.einsum("smk,sm,sml->kl", jz, w, jz),
+        hzx=np.einsum("smk,sm,smj->skj", jz, w, jx),
+        hxx=np.einsum("smi,sm,smj->sij", jx, w, jx),
+    )  # fmt: skip
+
+
+def _linearize(lin_f, base, z, X, V, Y, sigma, c):
+    r, jz, jx = (np.asarray(a) for a in lin_f(base, jnp.asarray(z), jnp.asarray(X), V, Y, sigma))
+    w, rho, _ = _huber_np(r, c)
+    out = _blocks(r, jz, jx, w)
+    out["cost"], out["jz"], out["jx"] = float(rho.sum()), jz, jx
+    return out
 
 
 def _solve_step(lin, lam: float, fix_z: bool):
@@ -253,8 +277,8 @@ def _lm(progs, base, space, z, X, seg, sigma, c, max_iter, tol, fix_z, history):
     lo, hi = space.z_bounds()
     V, Y = jnp.asarray(seg.v), jnp.asarray(seg.y)
     lam = 1e-3
-    lin = lin_f(base, jnp.asarray(z), jnp.asarray(X), V, Y, sigma, c)
-    cur = float(lin["cost"])
+    lin = _linearize(lin_f, base, z, X, V, Y, sigma, c)
+    cur = lin["cost"]
     n_iter, converged = 0, False
     for n_iter in range(1, max_iter + 1):
         improved = False
@@ -274,7 +298,7 @@ def _lm(progs, base, space, z, X, seg, sigma, c, max_iter, tol, fix_z, history):
         z, X, cur = z_new, X_new, new
         history.append(cur)
         lam = max(lam / 3.0, 1e-9)
-        lin = lin_f(base, jnp.asarray(z), jnp.asarray(X), V, Y, sigma, c)
+        lin = _linearize(lin_f, base, z, X, V, Y, sigma, c)
         if rel < tol:
             converged = True
             break
@@ -306,28 +330,59 @@ def fit(space: FitSpace, seg: Segments, ts: float, cfg: FitConfig = FitConfig(),
         sigma = new_sigma
     # final linearization at the solution with the final sigma
     cost_f, lin_f, _ = progs
-    lin = lin_f(base, jnp.asarray(z), jnp.asarray(X), jnp.asarray(seg.v), jnp.asarray(seg.y), jnp.asarray(sigma), c)
-    cov, cov_gn = _covariances(lin, n_unknowns=space.n + 4 * seg.n)
+    lin = _linearize(lin_f, base, z, X, jnp.asarray(seg.v), jnp.asarray(seg.y), jnp.asarray(sigma), c)
+    cov, cov_model, cov_sandwich = _covariances(lin, c, n_unknowns=space.n + 4 * seg.n)
     return FitResult(
         space=space, z=np.asarray(z), params=space.params(np.asarray(z)),
-        x0=np.asarray(X), cov_z=cov, cov_z_gn=cov_gn, sigma=np.asarray(sigma),
+        x0=np.asarray(X), cov_z=cov, cov_z_model=cov_model, cov_z_sandwich=cov_sandwich, sigma=np.asarray(sigma),
         cost=float(lin["cost"]), n_iter=total, converged=converged, history=history,
         n_segments=seg.n, n_residuals=int(np.asarray(lin["r"]).size), ts=float(ts), n_sub=int(n_sub),
     )  # fmt: skip
 
 
-def _covariances(lin, n_unknowns: int):
-    hxx = np.asarray(lin["hxx"]) + 1e-12 * np.eye(4)
-    hzx = np.asarray(lin["hzx"])
+def _profiled(blocks):
+    """``(B, u)``: the information of ``z`` with the initial states eliminated, and the
+    per-segment profile scores."""
+    hxx = blocks["hxx"] + 1e-12 * np.eye(4)
+    hzx = blocks["hzx"]
     inv = np.linalg.inv(hxx)
-    b = np.asarray(lin["hzz"]) - np.einsum("ski,sij,slj->kl", hzx, inv, hzx)
-    u = np.asarray(lin["gz"]) - np.einsum("ski,sij,sj->sk", hzx, inv, np.asarray(lin["gx"]))
+    b = blocks["hzz"] - np.einsum("ski,sij,slj->kl", hzx, inv, hzx)
+    u = blocks["gz"] - np.einsum("ski,sij,sj->sk", hzx, inv, blocks["gx"])
+    return b, u
+
+
+def loewner_max(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest-by-construction covariance ``C >= a`` and ``C >= b`` in every direction:
+    ``a = L L^T``, ``L^-1 b L^-T = U diag(l) U^T``, ``C = L U diag(max(l, 1)) U^T L^T``."""
+    n = a.shape[0]
+    if n == 0:
+        return a
+    ev, vec = np.linalg.eigh(0.5 * (a + a.T))
+    ev = np.maximum(ev, 1e-300)
+    l_half = vec * np.sqrt(ev)  # a = l_half l_half^T
+    li = np.linalg.pinv(l_half)
+    m = li @ b @ li.T
+    lm, um = np.linalg.eigh(0.5 * (m + m.T))
+    t = l_half @ um
+    return (t * np.maximum(lm, 1.0)) @ t.T
+
+
+def _covariances(lin, c: float, n_unknowns: int):
+    """Reported, model-based and sandwich covariances of ``z`` (module docstring)."""
+    r, jz, jx = lin["r"], lin["jz"], lin["jx"]
+    w, _, dpsi = _huber_np(r, c)
+    psi = w * r
+    # model-based (Huber 1981): E[psi^2] / E[psi']^2 (J^T J)^-1, with J profiled
+    b1, _ = _profiled(_blocks(r, jz, jx, np.ones_like(r)))
+    k = float(np.sum(psi**2) / max(r.size - n_unknowns, 1)) / max(float(np.mean(dpsi)), 1e-12) ** 2
+    cov_model = k * np.linalg.pinv(b1)
+    # clustered sandwich: bread from psi' (the robust cost's Gauss-Newton Hessian), meat from
+    # the per-segment profile scores of psi
+    bread, u = _profiled(_blocks(r, jz, jx, dpsi))
     s = u.shape[0]
-    meat = (s / max(s - 1, 1)) * u.T @ u
-    b_inv = np.linalg.pinv(b)
-    r, w = np.asarray(lin["r"]), np.asarray(lin["w"])
-    s2 = float(np.sum(w * r * r) / max(r.size - n_unknowns, 1))
-    return b_inv @ meat @ b_inv, s2 * b_inv
+    bi = np.linalg.pinv(bread)
+    cov_sw = bi @ ((s / max(s - 1, 1)) * u.T @ u) @ bi
+    return loewner_max(cov_model, cov_sw), cov_model, cov_sw
 
 
 def _fixed(params: PlantParams) -> FitSpace:
