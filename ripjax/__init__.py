@@ -13,6 +13,7 @@ import jax as _jax
 _jax.config.update("jax_enable_x64", True)
 
 from . import controllers, dynamics, linear, params  # noqa: E402
+from . import data  # noqa: E402  (rig logs: ripjax.data.load_log, Log)
 from .controllers import Controller, Observation, open_loop, parse_input_spec  # noqa: E402
 from .dynamics import (  # noqa: E402
     accelerations,

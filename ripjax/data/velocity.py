@@ -16,20 +16,21 @@ window's polynomial fit is evaluated off-centre (``mode="interp"``).
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import savgol_filter
 
 from .log import LogError
 
 __all__ = ["estimate_velocity"]
 
 
-def estimate_velocity(t, angle, *, window: float = 0.02, polyorder: int = 3) -> np.ndarray:
+def estimate_velocity(t, angle, *, window: float = 0.04, polyorder: int = 3) -> np.ndarray:
     """The time derivative of ``angle`` [rad] sampled at times ``t`` [s], in rad/s.
 
     ``t`` must be uniformly sampled (every step within 1 % of the median ``dt``; split a
     log with gaps into segments first). ``window`` [s] is the width of the centred fit,
     rounded to an odd number ``w`` of samples, at least ``polyorder + 2`` (a ``window``
     below that uses the smallest). ``angle`` should be unwrapped (a :class:`Log`'s is).
+    The defaults (40 ms, cubic: 21 samples at 2 ms) suit 2048-count encoders and pendulum
+    motions of up to about 5 Hz (``tests/test_data.py`` checks 1.5 and 5 Hz sines).
     """
     t = np.asarray(t, dtype=np.float64)
     x = np.asarray(angle, dtype=np.float64)
@@ -52,4 +53,6 @@ def estimate_velocity(t, angle, *, window: float = 0.02, polyorder: int = 3) -> 
     w = max(w + (w % 2 == 0), polyorder + 1 + polyorder % 2)  # odd, > polyorder
     if w > x.size:
         raise LogError(f"estimate_velocity: {x.size} samples are fewer than the window's {w}")
+    from scipy.signal import savgol_filter  # here: keeps `import ripjax` light
+
     return savgol_filter(x, w, polyorder, deriv=1, delta=dt, mode="interp")
