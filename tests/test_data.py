@@ -92,8 +92,11 @@ CASES = list(itertools.product([False, True], [False, True], [(1, 1, 1), (-1, -1
                                [False, True], [False, True], [False, True]))
 
 
-@pytest.mark.parametrize("fmt", sorted(SUFFIX))
-@pytest.mark.parametrize("deg,up,signs,wrapped,use_dt,renamed", CASES)
+# every convention through CSV (the format ripjax parses itself), a spread of them through the others
+ROUND_TRIPS = [("csv", *c) for c in CASES] + [(f, *c) for f in ("npz", "parquet", "mat") for c in CASES[::5]]
+
+
+@pytest.mark.parametrize("fmt,deg,up,signs,wrapped,use_dt,renamed", ROUND_TRIPS)
 def test_round_trip_recovers_the_trajectory(tmp_path, fmt, deg, up, signs, wrapped, use_dt, renamed):
     sig = synthetic()
     cols = to_file_convention(sig, deg=deg, up=up, signs=signs, wrapped=wrapped)
@@ -376,6 +379,60 @@ def test_random_bytes_give_logerror(data, suffix):
     p.write_bytes(data)
     with pytest.raises(LogError):
         load_log(p)
+
+
+def _valid_bytes(fmt):
+    sig = synthetic()
+    cols = {k: sig[k][:40] for k in ("t", "theta", "alpha", "voltage")}
+    p = write(_FUZZ_DIR / ("valid" + SUFFIX[fmt]), cols, fmt)
+    return p.read_bytes()
+
+
+_VALID = {fmt: _valid_bytes(fmt) for fmt in ("npz", "parquet", "mat")}
+
+
+@settings(max_examples=120, deadline=None)
+@given(fmt=st.sampled_from(sorted(_VALID)), cut=st.integers(0, 100_000),
+       flips=st.lists(st.tuples(st.integers(0, 100_000), st.integers(0, 255)), max_size=4))
+def test_corrupted_binary_files_give_logerror_or_a_valid_log(fmt, cut, flips):
+    data = bytearray(_VALID[fmt])
+    for pos, byte in flips:
+        data[pos % len(data)] = byte
+    if cut % 3 == 0:  # a third of the cases truncated as well
+        data = data[: cut % len(data)]
+    p = _FUZZ_DIR / ("mutated" + SUFFIX[fmt])
+    p.write_bytes(bytes(data))
+    try:
+        log = load_log(p)
+    except LogError as e:
+        assert "\n" not in str(e) and str(e).startswith("mutated")
+    else:
+        check_valid(log)
+
+
+def test_mat_with_an_unknown_type_tag_is_refused_not_a_crash(tmp_path):
+    # scipy.io.loadmat (1.17) dies with a segmentation fault on this one flipped byte
+    data = bytearray(_VALID["mat"])
+    j = data.index(b"\x09\x00\x00\x00", data.index(b"theta"))  # the miDOUBLE tag of theta's data
+    data[j + 1] = 0x88
+    (tmp_path / "flip.mat").write_bytes(bytes(data))
+    with pytest.raises(LogError, match=r"flip\.mat: corrupt MATLAB file: unknown data type 34825 at byte"):
+        load_log(tmp_path / "flip.mat")
+
+
+def test_mat_checker_accepts_what_savemat_writes(tmp_path):
+    import scipy.sparse
+
+    sig = synthetic()
+    content = {k: sig[k] for k in ("t", "theta", "alpha", "voltage")}
+    content.update(c=np.array([1 + 2j, 3]), s="bench 3", cell=np.array([np.ones(3), "ab"], dtype=object),
+                   st={"a": np.ones(2), "b": {"x": "y"}}, sp=scipy.sparse.eye(3, format="csc"),
+                   flags=np.array([True, False]), empty=np.array([]), counts=np.arange(N, dtype=np.int16))
+    for compress in (False, True):
+        scipy.io.savemat(tmp_path / "all.mat", content, do_compression=compress)
+        log = load_log(tmp_path / "all.mat")
+        np.testing.assert_allclose(log.alpha, sig["alpha"], atol=1e-12)
+        assert set(log.extra) == {"counts"}
 
 
 # ---------------------------------------------------------------------------------------------

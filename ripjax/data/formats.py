@@ -22,6 +22,7 @@ reason, never a traceback.
 from __future__ import annotations
 
 import csv
+import io
 from pathlib import Path
 from typing import NamedTuple
 
@@ -83,7 +84,7 @@ def _read_csv(path: Path, header: list[str] | None) -> Table:
         raise LogError(f"{path.name}: not a text (UTF-8) file: byte {err.start} cannot be decoded") from err
     if "\x00" in text:
         raise LogError(f"{path.name}: not a text file (contains NUL bytes)")
-    rows = csv.reader(text.splitlines(), skipinitialspace=True, strict=True)
+    rows = csv.reader(io.StringIO(text), skipinitialspace=True, strict=True)
     names = None if header is None else list(header)
     cells: list[list[str]] = []
     lines: list[int] = []
@@ -143,6 +144,9 @@ def _is_numeric(t) -> bool:
 def _read_mat(path: Path) -> Table:
     import scipy.io
 
+    from .matcheck import check_mat5
+
+    check_mat5(path.read_bytes(), path.name)  # scipy can crash on a corrupt file: look first
     try:
         data = scipy.io.loadmat(path, squeeze_me=True, simplify_cells=True)
     except NotImplementedError as err:  # scipy: "Please use HDF reader for matlab v7.3 files"

@@ -83,12 +83,12 @@ def _numeric(name: str, table: Table, col: str, field: str) -> np.ndarray:
     if isinstance(raw, list):  # csv text cells
         try:
             return np.array(raw, dtype=np.float64)
-        except ValueError:
+        except (ValueError, TypeError, OverflowError):
             values = []
             for row, cell in enumerate(raw):
                 try:
                     values.append(float(cell))
-                except ValueError:
+                except (ValueError, TypeError, OverflowError):
                     where = f"row {row}" + (f" (line {int(table.lines[row])})" if table.lines is not None else "")
                     shown = cell if len(cell) <= 40 else cell[:37] + "..."
                     raise LogError(f"{name}: {label}, {where}: not a number: {shown!r}") from None
@@ -108,7 +108,7 @@ def _extra(raw, n: int):
     if isinstance(raw, list):
         try:
             return np.array(raw, dtype=np.float64)
-        except ValueError:
+        except (ValueError, TypeError, OverflowError):
             return np.array(raw, dtype=str)
     if isinstance(raw, np.ndarray) and raw.ndim == 1 and raw.shape[0] == n and raw.dtype != object:
         return raw
