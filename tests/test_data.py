@@ -528,5 +528,27 @@ def test_qube1_balance_episodes_match_source():
         check_quantum(log.theta, 1e-9)
 
 
+@needs_real
+def test_realdata_summary_experiment_matches_the_readme():
+    import importlib.util
+
+    path = Path(__file__).resolve().parent.parent / "experiments" / "realdata_summary.py"
+    spec = importlib.util.spec_from_file_location("realdata_summary", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    res = mod.summarize(REAL)
+    assert mod.table(res).count("\n|") == len(res) + 1
+    q2 = [res[f"qube2_swingup_samir/SwingUpData{k}"] for k in (1, 2, 3)]
+    # README: "within 10 deg of upright for good from 2.9 s and 3.0 s" (sets 1, 2), set 3 keeps swinging
+    assert q2[0]["upright_for_good_from_s"] == pytest.approx(2.9, abs=0.05)
+    assert q2[1]["upright_for_good_from_s"] == pytest.approx(3.0, abs=0.05)
+    assert q2[2]["upright_for_good_from_s"] is None
+    assert max(r["max_abs_voltage_V"] for r in q2[:2]) <= 5.7 and q2[2]["max_abs_voltage_V"] == pytest.approx(9, abs=0.1)
+    decar = [r for k, r in res.items() if k.startswith("qube1")]
+    assert len(decar) == 3 and all(r["max_abs_voltage_V"] == 10.0 for r in decar)  # clamped at the catch
+    assert all(r["max_upright_error_second_half_deg"] < 20 for r in decar)  # balanced
+    assert all(r["max_upright_error_second_half_deg"] < 10 for r in q2[:2])
+
+
 def test_package_exports_data():
     assert ripjax.data.load_log is load_log
