@@ -219,6 +219,8 @@ GOOD = "t,theta,alpha,voltage\n0,0,0,0\n0.002,0.1,0.2,1\n0.004,0.2,0.3,2\n0.006,
         (GOOD, {"min_duration": float("nan")}, r"bad\.csv: min_duration must be a finite number >= 0"),
         (GOOD, {"columns": {"pwm": "u"}}, r"bad\.csv: columns: unknown name 'pwm'; allowed: t, theta, alpha"),
         (GOOD, {"columns": {"theta": "x", "alpha": "x"}}, r"bad\.csv: columns map both 'theta' and 'alpha' to"),
+        (GOOD.replace(",", ";"), {}, r"bad\.csv: no column 't'; columns found: t;theta;alpha;voltage "
+                                     r"\(columns must be separated by ','\)"),
         (GOOD, {"format": "xlsx"}, r"bad\.csv: unknown format 'xlsx'; allowed: csv, npz, parquet, mat"),
     ],
 )
@@ -226,6 +228,13 @@ def test_csv_errors_name_file_column_row(tmp_path, text, kw, pattern):
     with pytest.raises(LogError, match=pattern) as e:
         load_log(csv_text(tmp_path, text), **kw)
     one_line(e)
+
+
+def test_trailing_commas_and_comments_are_accepted(tmp_path):
+    text = "# bench 3, 2026-12-14\n" + GOOD.replace("\n", ",\n") + "\n\n"
+    log = load_log(csv_text(tmp_path, text))
+    np.testing.assert_array_equal(log.voltage, [0, 1, 2, 3])
+    assert log.extra == {}
 
 
 def test_renamed_column_is_named_in_errors(tmp_path):

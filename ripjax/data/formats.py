@@ -86,6 +86,7 @@ def _read_csv(path: Path, header: list[str] | None) -> Table:
         raise LogError(f"{path.name}: not a text file (contains NUL bytes)")
     rows = csv.reader(io.StringIO(text), skipinitialspace=True, strict=True)
     names = None if header is None else list(header)
+    trailing = False
     cells: list[list[str]] = []
     lines: list[int] = []
     for row in rows:
@@ -93,7 +94,8 @@ def _read_csv(path: Path, header: list[str] | None) -> Table:
             continue
         row = [c.strip() for c in row]
         if names is None:
-            names = row
+            trailing = len(row) > 1 and row[-1] == ""  # "t,theta,alpha,voltage," (a trailing comma)
+            names = row[:-1] if trailing else row
             bad = [c for c in names if not c]
             if bad:
                 raise LogError(f"{path.name}: line {rows.line_num}: empty column name in the header")
@@ -101,6 +103,8 @@ def _read_csv(path: Path, header: list[str] | None) -> Table:
             if dup:
                 raise LogError(f"{path.name}: line {rows.line_num}: column name(s) {', '.join(dup)} repeated")
             continue
+        if trailing and len(row) == len(names) + 1 and row[-1] == "":
+            row = row[:-1]
         if len(row) != len(names):
             raise LogError(
                 f"{path.name}: row {len(cells)} (line {rows.line_num}): {len(row)} fields, "

@@ -148,12 +148,13 @@ def convert_table(
     columns = dict(columns or {})
     if "t" in columns and time_column not in ("t", None, columns["t"]):
         raise LogError(f"{name}: columns['t'] = {columns['t']!r} and time_column = {time_column!r} disagree")
-    names = {f: columns.get(f, f) for f in ("theta", "alpha", "voltage")}
+    names = {}
     if dt is None:
         t_col = columns.get("t", time_column)
         if t_col is None:
             raise LogError(f"{name}: no time: give time_column (a column of the file) or dt (the sample time)")
         names["t"] = t_col
+    names.update({f: columns.get(f, f) for f in ("theta", "alpha", "voltage")})
     for f in ("theta_dot", "alpha_dot"):  # optional: used when mapped or present under ripjax's name
         if f in columns or f in table.columns:
             names[f] = columns.get(f, f)
@@ -162,7 +163,10 @@ def convert_table(
         if col not in table.columns:
             shown = ", ".join(found) if len(found) <= 30 else ", ".join(found[:30]) + f", ... ({len(found)})"
             via = "" if col == field else f" (for {field})"
-            raise LogError(f"{name}: no column {col!r}{via}; columns found: {shown or 'none'}")
+            hint = ""
+            if len(found) == 1 and any(c in found[0] for c in ";\t|"):
+                hint = " (columns must be separated by ',')"
+            raise LogError(f"{name}: no column {col!r}{via}; columns found: {shown or 'none'}{hint}")
     arrays = {field: _numeric(name, table, col, field) for field, col in names.items()}
     lengths = {names[f]: a.shape[0] for f, a in arrays.items()}
     if len(set(lengths.values())) > 1:
