@@ -8,8 +8,10 @@ row. Fuzzed CSV text gives a LogError or a valid Log, nothing else. The shared r
 logs (skipped when absent) are checked against the facts in their SOURCE.md.
 """
 
+import atexit
 import itertools
 import math
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -364,7 +366,8 @@ _OPS = st.lists(st.tuples(st.sampled_from(["insert", "delete", "replace", "dup_l
 _FUZZ_BASE = "t, theta, alpha, voltage, theta_dot\n" + "".join(
     f"{0.002 * k:.3f}, {0.01 * k:.4f}, {3.0 - 0.7 * k:.4f}, {math.sin(k):.5f}, {k % 5}\n" for k in range(12)
 )
-_FUZZ_DIR = Path(tempfile.mkdtemp(prefix="ripjax_fuzz_"))
+_FUZZ_DIR = Path(tempfile.mkdtemp(prefix="ripjax_fuzz_"))  # hypothesis reuses it across examples
+atexit.register(shutil.rmtree, _FUZZ_DIR, ignore_errors=True)
 
 
 @settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -51,7 +51,9 @@ def detect_format(path: Path, format: str | None) -> str:
         if suffix in suffixes:
             return name
     allowed = ", ".join(s for ss in FORMATS.values() for s in ss)
-    raise LogError(f"{path.name}: cannot tell the format from the suffix {suffix!r} ({allowed}); pass format=")
+    raise LogError(
+        f"{path.name}: cannot tell the format from the suffix {suffix!r} ({allowed}); pass format="
+    )
 
 
 def _reason(err: BaseException) -> str:

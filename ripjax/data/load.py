@@ -30,12 +30,16 @@ from typing import Mapping
 import numpy as np
 
 from .formats import Table, detect_format, read_table
-from .log import SIGNALS, Log, LogError, log_from_arrays
+from .log import SIGNALS, Log, LogError, _where, log_from_arrays
 
 __all__ = ["load_log"]
 
 _ANGLE_UNITS = {"rad": 1.0, "deg": math.pi / 180.0}
 _ALPHA_ZERO = ("down", "up")
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool)
 
 
 def _check_options(name, columns, angle_unit, alpha_zero, signs, dt, time_column, wrapped, min_duration):
@@ -57,21 +61,17 @@ def _check_options(name, columns, angle_unit, alpha_zero, signs, dt, time_column
     if alpha_zero not in _ALPHA_ZERO:
         raise LogError(f"{name}: alpha_zero must be one of {', '.join(_ALPHA_ZERO)}, got {alpha_zero!r}")
     for key, s in signs.items():
-        if isinstance(s, bool) or not isinstance(s, (int, float, np.integer, np.floating)) or s not in (1, -1):
+        if not _is_number(s) or s not in (1, -1):
             raise LogError(f"{name}: {key} must be 1 or -1, got {s!r}")
     if dt is not None:
-        if isinstance(dt, bool) or not isinstance(dt, (int, float, np.integer, np.floating)) or not (
-            math.isfinite(dt) and dt > 0
-        ):
+        if not (_is_number(dt) and math.isfinite(dt) and dt > 0):
             raise LogError(f"{name}: dt must be a finite number > 0 [s], got {dt!r}")
     if time_column is not None and (not isinstance(time_column, str) or not time_column):
         raise LogError(f"{name}: time_column must be a column name or None, got {time_column!r}")
     if wrapped not in (None, True, False) or (wrapped is not None and not isinstance(wrapped, bool)):
         raise LogError(f"{name}: wrapped must be None (detect), True or False, got {wrapped!r}")
     if min_duration is not None:
-        if isinstance(min_duration, bool) or not isinstance(
-            min_duration, (int, float, np.integer, np.floating)
-        ) or not (math.isfinite(min_duration) and min_duration >= 0):
+        if not (_is_number(min_duration) and math.isfinite(min_duration) and min_duration >= 0):
             raise LogError(f"{name}: min_duration must be a finite number >= 0 [s], got {min_duration!r}")
 
 
@@ -89,7 +89,7 @@ def _numeric(name: str, table: Table, col: str, field: str) -> np.ndarray:
                 try:
                     values.append(float(cell))
                 except (ValueError, TypeError, OverflowError):
-                    where = f"row {row}" + (f" (line {int(table.lines[row])})" if table.lines is not None else "")
+                    where = _where(row, table.lines)
                     shown = cell if len(cell) <= 40 else cell[:37] + "..."
                     raise LogError(f"{name}: {label}, {where}: not a number: {shown!r}") from None
             return np.array(values, dtype=np.float64)
@@ -152,7 +152,7 @@ def convert_table(
     if dt is None:
         t_col = columns.get("t", time_column)
         if t_col is None:
-            raise LogError(f"{name}: no time: give time_column (a column of the file) or dt (the sample time)")
+            raise LogError(f"{name}: no time: give time_column (a column of the file) or dt (sample time)")
         names["t"] = t_col
     names.update({f: columns.get(f, f) for f in ("theta", "alpha", "voltage")})
     for f in ("theta_dot", "alpha_dot"):  # optional: used when mapped or present under ripjax's name
@@ -180,7 +180,7 @@ def convert_table(
         bad = ~np.isfinite(a)
         if bad.any():
             row = int(np.argmax(bad))
-            where = f"row {row}" + (f" (line {int(table.lines[row])})" if table.lines is not None else "")
+            where = _where(row, table.lines)
             col = names.get(field, field)
             label = f"column '{col}'" + ("" if col == field else f" ({field})")
             raise LogError(f"{name}: {label}, {where}: value {a[row]} is not finite")

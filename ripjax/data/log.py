@@ -73,7 +73,8 @@ class Log(NamedTuple):
                 raise LogError(f"{self.source}: segment {name} must be an integer sample index, got {v!r}")
         if not 0 <= start < stop <= n or stop - start < 2:
             raise LogError(
-                f"{self.source}: segment({start}, {stop}) must satisfy 0 <= start, start + 2 <= stop <= n = {n}"
+                f"{self.source}: segment({start}, {stop}) must satisfy "
+                f"0 <= start, start + 2 <= stop <= n = {n}"
             )
         s = slice(int(start), int(stop))
         return Log(
@@ -93,9 +94,8 @@ class Log(NamedTuple):
         is ``segment(j*step, j*step + size)`` (windows that share their end sample, for
         multiple shooting, are ``split(size, size - 1)``)."""
         step = size if step is None else step
-        for name, v in (("size", size), ("step", step)):
-            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < (2 if name == "size" else 1):
-                lo = 2 if name == "size" else 1
+        for name, v, lo in (("size", size, 2), ("step", step, 1)):
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < lo:
                 raise LogError(f"{self.source}: split {name} must be an integer >= {lo}, got {v!r}")
         if size > self.n:
             raise LogError(f"{self.source}: split size {size} exceeds the log's {self.n} samples")
@@ -176,7 +176,9 @@ def log_from_arrays(
     if min_duration is not None:
         dur = float(out["t"][-1] - out["t"][0])
         if dur < min_duration:
-            raise LogError(f"{source}: log too short: {dur:g} s ({n} samples), min_duration is {min_duration:g} s")
+            raise LogError(
+                f"{source}: log too short: {dur:g} s ({n} samples), min_duration is {min_duration:g} s"
+            )
     kept = {}
     for key, a in (extra or {}).items():
         a = np.asarray(a)

@@ -35,7 +35,7 @@ def estimate_velocity(t, angle, *, window: float = 0.04, polyorder: int = 3) -> 
     t = np.asarray(t, dtype=np.float64)
     x = np.asarray(angle, dtype=np.float64)
     if t.ndim != 1 or x.shape != t.shape:
-        raise LogError(f"estimate_velocity: t and angle must be 1-D of one length, got {t.shape} and {x.shape}")
+        raise LogError(f"estimate_velocity: t and angle must be 1-D, one length; got {t.shape}, {x.shape}")
     if not (isinstance(polyorder, (int, np.integer)) and 1 <= polyorder <= 6):
         raise LogError(f"estimate_velocity: polyorder must be an integer in [1, 6], got {polyorder!r}")
     if not (np.isfinite(window) and window > 0):
@@ -48,7 +48,9 @@ def estimate_velocity(t, angle, *, window: float = 0.04, polyorder: int = 3) -> 
     dt = float(np.median(d))
     if not dt > 0 or np.abs(d - dt).max() > 0.01 * dt:
         k = int(np.argmax(np.abs(d - dt))) + 1
-        raise LogError(f"estimate_velocity: t is not uniformly sampled (row {k}: step {d[k - 1]:g} s, median {dt:g} s)")
+        raise LogError(
+            f"estimate_velocity: t is not uniformly sampled (row {k}: step {d[k - 1]:g} s, median {dt:g} s)"
+        )
     w = int(round(window / dt))
     w = max(w + (w % 2 == 0), polyorder + 1 + polyorder % 2)  # odd, > polyorder
     if w > x.size:
