@@ -22,6 +22,7 @@ reason, never a traceback.
 from __future__ import annotations
 
 import csv
+import io
 from pathlib import Path
 from typing import NamedTuple
 
@@ -50,7 +51,9 @@ def detect_format(path: Path, format: str | None) -> str:
         if suffix in suffixes:
             return name
     allowed = ", ".join(s for ss in FORMATS.values() for s in ss)
-    raise LogError(f"{path.name}: cannot tell the format from the suffix {suffix!r} ({allowed}); pass format=")
+    raise LogError(
+        f"{path.name}: cannot tell the format from the suffix {suffix!r} ({allowed}); pass format="
+    )
 
 
 def _reason(err: BaseException) -> str:
@@ -83,8 +86,9 @@ def _read_csv(path: Path, header: list[str] | None) -> Table:
         raise LogError(f"{path.name}: not a text (UTF-8) file: byte {err.start} cannot be decoded") from err
     if "\x00" in text:
         raise LogError(f"{path.name}: not a text file (contains NUL bytes)")
-    rows = csv.reader(text.splitlines(), skipinitialspace=True, strict=True)
+    rows = csv.reader(io.StringIO(text), skipinitialspace=True, strict=True)
     names = None if header is None else list(header)
+    trailing = False
     cells: list[list[str]] = []
     lines: list[int] = []
     for row in rows:
@@ -92,7 +96,8 @@ def _read_csv(path: Path, header: list[str] | None) -> Table:
             continue
         row = [c.strip() for c in row]
         if names is None:
-            names = row
+            trailing = len(row) > 1 and row[-1] == ""  # "t,theta,alpha,voltage," (a trailing comma)
+            names = row[:-1] if trailing else row
             bad = [c for c in names if not c]
             if bad:
                 raise LogError(f"{path.name}: line {rows.line_num}: empty column name in the header")
@@ -100,6 +105,8 @@ def _read_csv(path: Path, header: list[str] | None) -> Table:
             if dup:
                 raise LogError(f"{path.name}: line {rows.line_num}: column name(s) {', '.join(dup)} repeated")
             continue
+        if trailing and len(row) == len(names) + 1 and row[-1] == "":
+            row = row[:-1]
         if len(row) != len(names):
             raise LogError(
                 f"{path.name}: row {len(cells)} (line {rows.line_num}): {len(row)} fields, "
@@ -143,6 +150,9 @@ def _is_numeric(t) -> bool:
 def _read_mat(path: Path) -> Table:
     import scipy.io
 
+    from .matcheck import check_mat5
+
+    check_mat5(path.read_bytes(), path.name)  # scipy can crash on a corrupt file: look first
     try:
         data = scipy.io.loadmat(path, squeeze_me=True, simplify_cells=True)
     except NotImplementedError as err:  # scipy: "Please use HDF reader for matlab v7.3 files"

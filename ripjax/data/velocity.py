@@ -16,25 +16,26 @@ window's polynomial fit is evaluated off-centre (``mode="interp"``).
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import savgol_filter
 
 from .log import LogError
 
 __all__ = ["estimate_velocity"]
 
 
-def estimate_velocity(t, angle, *, window: float = 0.02, polyorder: int = 3) -> np.ndarray:
+def estimate_velocity(t, angle, *, window: float = 0.04, polyorder: int = 3) -> np.ndarray:
     """The time derivative of ``angle`` [rad] sampled at times ``t`` [s], in rad/s.
 
     ``t`` must be uniformly sampled (every step within 1 % of the median ``dt``; split a
     log with gaps into segments first). ``window`` [s] is the width of the centred fit,
     rounded to an odd number ``w`` of samples, at least ``polyorder + 2`` (a ``window``
     below that uses the smallest). ``angle`` should be unwrapped (a :class:`Log`'s is).
+    The defaults (40 ms, cubic: 21 samples at 2 ms) suit 2048-count encoders and pendulum
+    motions of up to about 5 Hz (``tests/test_data.py`` checks 1.5 and 5 Hz sines).
     """
     t = np.asarray(t, dtype=np.float64)
     x = np.asarray(angle, dtype=np.float64)
     if t.ndim != 1 or x.shape != t.shape:
-        raise LogError(f"estimate_velocity: t and angle must be 1-D of one length, got {t.shape} and {x.shape}")
+        raise LogError(f"estimate_velocity: t and angle must be 1-D, one length; got {t.shape}, {x.shape}")
     if not (isinstance(polyorder, (int, np.integer)) and 1 <= polyorder <= 6):
         raise LogError(f"estimate_velocity: polyorder must be an integer in [1, 6], got {polyorder!r}")
     if not (np.isfinite(window) and window > 0):
@@ -47,9 +48,13 @@ def estimate_velocity(t, angle, *, window: float = 0.02, polyorder: int = 3) -> 
     dt = float(np.median(d))
     if not dt > 0 or np.abs(d - dt).max() > 0.01 * dt:
         k = int(np.argmax(np.abs(d - dt))) + 1
-        raise LogError(f"estimate_velocity: t is not uniformly sampled (row {k}: step {d[k - 1]:g} s, median {dt:g} s)")
+        raise LogError(
+            f"estimate_velocity: t is not uniformly sampled (row {k}: step {d[k - 1]:g} s, median {dt:g} s)"
+        )
     w = int(round(window / dt))
     w = max(w + (w % 2 == 0), polyorder + 1 + polyorder % 2)  # odd, > polyorder
     if w > x.size:
         raise LogError(f"estimate_velocity: {x.size} samples are fewer than the window's {w}")
+    from scipy.signal import savgol_filter  # here: keeps `import ripjax` light
+
     return savgol_filter(x, w, polyorder, deriv=1, delta=dt, mode="interp")
