@@ -248,8 +248,8 @@ def _thesis() -> PlantParams:
     )  # fmt: skip
 
 
-def _qube2() -> PlantParams:
-    """Quanser QUBE-Servo 2 with its rotary pendulum module.
+def _qube2_courseware() -> PlantParams:
+    """Quanser QUBE-Servo 2 with its rotary pendulum module: the course-ware's values.
 
     Source: Quanser, *QUBE-Servo 2 User Manual* and the course-ware parameter script
     ``qube2_rotpen_param.m``: ``Rm = 8.4`` ohm, ``kt = km = 0.042``, arm ``mr = 0.095`` kg,
@@ -293,8 +293,14 @@ def _rotpen() -> PlantParams:
     )  # fmt: skip
 
 
+def _qube2() -> PlantParams:
+    """The QUBE-Servo 2 as identified (for now: the course-ware values)."""
+    return _qube2_courseware()
+
+
 PRESETS: dict[str, Callable[[], PlantParams]] = {
     "qube2": _qube2,
+    "qube2-courseware": _qube2_courseware,
     "rotpen": _rotpen,
     "thesis": _thesis,
 }
@@ -302,7 +308,7 @@ DEFAULT_PRESET = "qube2"
 
 
 def preset(name: str = DEFAULT_PRESET) -> PlantParams:
-    """A named, validated parameter set: ``qube2`` (default), ``rotpen`` or ``thesis``."""
+    """A named, validated parameter set: ``qube2`` (default), ``qube2-courseware``, ``rotpen`` or ``thesis``."""
     try:
         factory = PRESETS[name]
     except KeyError:

@@ -3,7 +3,8 @@ r"""Which plant fields an identification fits, on which scale, within which boun
 The optimizer works on an unconstrained-looking vector ``z``, one entry per fitted field:
 
 - ``"log"`` scale (strictly positive fields: inertias, dampings, motor constants):
-  ``value = exp(z)``; standard errors of ``z`` are relative errors of the value, and
+  ``value = exp(z)``, by default within ``[value / 20, 20 value]`` of the start
+  (dampings: ``[value / 1000, 20 value]``); standard errors of ``z`` are relative errors of the value, and
   95 % intervals are ``exp(z +- 1.96 se)``;
 - ``"linear"`` scale (fields that may be zero or negative: Coulomb torques, the voltage
   offset, the delay): ``value = z * unit``, with ``unit`` a typical magnitude so that all
@@ -46,6 +47,9 @@ _LINEAR: dict[str, tuple[float, float, float]] = {
     "delay": (1e-3, 0.0, 5e-3),  # upper bound replaced by the log's sample time
 }
 _NOT_FITTABLE = ("V_max", "omega_c")  # a clip limit and a smoothing choice, not physics
+# Log fields whose default range reaches further down than value / 20: dampings of real
+# rigs are often far below the course-ware's round numbers.
+_WIDE_DOWN = {"b_p": 1e-3, "b_a": 1e-3}
 SCALES = ("log", "linear")
 
 
@@ -147,7 +151,7 @@ def fit_space(
         else:
             if v <= 0 and f not in bounds:
                 raise IdentifyError(f"--fit: {f!r} starts at {v}; give it a positive start or --bounds {f}=LOW:HIGH")
-            lo, hi = bounds.get(f, (v / 20.0, v * 20.0))
+            lo, hi = bounds.get(f, (v * _WIDE_DOWN.get(f, 1 / 20), v * 20.0))
             u, sc = 1.0, "log"
             if lo <= 0:
                 raise IdentifyError(f"--bounds: {f!r} is fitted on a log scale; its lower bound must be > 0, got {lo}")

@@ -72,3 +72,44 @@ def _simulate_states(p, x0, v, ts, n_sub):
         return xs
 
     return run(p, x0, v)
+
+
+# The synthetic-recovery protocol (experiments/identify_synthetic.py, tests/identify)
+RECOVERY_FIELDS = ("J_p", "b_p", "c_p", "k_t", "b_a", "c_a", "delay")
+
+
+def recovery_truth(base: PlantParams) -> PlantParams:
+    """The 'true' rig of the recovery protocol: ``base`` with every fitted field moved off
+    its starting value (a lighter pendulum damping, dry friction on both joints, a 0.6 ms
+    input delay)."""
+    return base._replace(J_p=base.J_p * 1.2, b_p=2e-5, c_p=3e-5, k_t=base.k_t * 1.05, b_a=1e-3, c_a=1.5e-3,
+                         delay=0.6e-3)
+
+
+def recovery_trial(seed: int, base: PlantParams, *, n_logs: int = 2, duration: float = 2.0, ts: float = 2e-3,
+                   noise_std: float = 1e-3, fields=RECOVERY_FIELDS, cfg=None) -> dict:
+    """Simulate ``n_logs`` logs of the recovery truth (seeded), fit ``fields`` from ``base``
+    (with ``b_p`` started at 1e-4), and say whether the truth lies in the 95 % intervals
+    (each field's, and the joint chi-square region)."""
+    from scipy.stats import chi2
+
+    from .fit import FitConfig, fit
+    from .segments import make_segments
+    from .space import fit_space
+
+    truth = recovery_truth(base)
+    logs = [synthetic_log(truth, 1000 * seed + i, duration=duration, ts=ts, noise_std=noise_std,
+                          source=f"synthetic-{seed}-{i}")[0] for i in range(n_logs)]
+    space = fit_space(base._replace(b_p=1e-4), fields, sample_time=ts)
+    cfg = cfg or FitConfig()
+    res = fit(space, make_segments(logs, int(round(cfg.horizon / ts))), ts, cfg)
+    ci = res.intervals()
+    true = {f: float(getattr(truth, f)) for f in fields}
+    d = res.z - space.to_z([true[f] for f in fields])
+    maha = float(d @ np.linalg.solve(res.cov_z, d))
+    return dict(
+        seed=seed, truth=true, fitted=res.values(), se=res.standard_errors(), ci95={f: list(ci[f]) for f in fields},
+        inside={f: bool(ci[f][0] <= true[f] <= ci[f][1]) for f in fields},
+        mahalanobis=maha, joint_inside=bool(maha <= chi2.ppf(0.95, len(fields))),
+        iterations=res.n_iter, converged=res.converged, sigma=[float(s) for s in res.sigma],
+    )  # fmt: skip

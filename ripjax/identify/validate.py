@@ -1,12 +1,14 @@
 r"""How well a model predicts a log it was not fitted to: k-step prediction errors.
 
 For evaluation instants :math:`t_0` spread over a held-out log (every ``stride`` seconds),
-the state at :math:`t_0 - W` is estimated from the angles in :math:`[t_0 - W, t_0]` alone
-(the model's own least-squares fit over a window of ``W = window`` seconds: no data after
-:math:`t_0` is used), the model then replays the logged voltage, and the prediction errors
-:math:`|\hat\theta - \theta|`, :math:`|\hat\alpha - \alpha|` are read ``k`` seconds after
-:math:`t_0` (default 10, 50 and 100 ms). Each model estimates its own initial states, so
-two parameter sets are compared on equal terms.
+the state at :math:`t_0` is estimated from the angles in :math:`[t_0 - W, t_0]` alone by a
+causal local quadratic (angles and their slopes at :math:`t_0`; ``W = window``, default
+20 ms): no data after :math:`t_0` is used, and the estimate is the same whichever model is
+judged, so two parameter sets are compared on equal terms. The model then replays the
+logged voltage from :math:`t_0`, and the prediction errors :math:`|\hat\theta - \theta|`,
+:math:`|\hat\alpha - \alpha|` are read ``k`` seconds later (default 10, 50 and 100 ms).
+(A model-based estimate of the state, fitted over the window, would let the model's own
+error leak into its initial state.)
 """
 
 from __future__ import annotations
@@ -16,38 +18,46 @@ from typing import Sequence
 import numpy as np
 
 from ..params import PlantParams
-from .fit import default_n_sub, fit_states, predict_segments
+from .fit import default_n_sub, predict_segments
 from .segments import Segments, make_segments
 
-__all__ = ["HORIZONS", "prediction_errors", "summarize_errors"]
+__all__ = ["HORIZONS", "causal_states", "prediction_errors", "summarize_errors"]
 
 HORIZONS = (0.01, 0.05, 0.1)
 
 
-def _windows(logs: Sequence, ts: float, window: float, horizon: float, stride: float) -> tuple[Segments, int]:
-    w = max(2, int(round(window / ts)))
-    k = max(1, int(round(horizon / ts)))
-    seg = make_segments(logs, w + k, stride=max(1, int(round(stride / ts))))
-    return seg, w
+def causal_states(y_hist: np.ndarray, ts: float) -> np.ndarray:
+    """States at the last sample of each history ``y_hist`` (S, W + 1, 2) from a quadratic
+    least-squares fit of each angle (value and slope at the end)."""
+    w = y_hist.shape[1]
+    k = np.arange(w, dtype=np.float64) - (w - 1)  # 0 at the end
+    vand = np.stack([np.ones_like(k), k, k * k], axis=1)
+    coef = np.linalg.lstsq(vand, y_hist.transpose(1, 0, 2).reshape(w, -1), rcond=None)[0].reshape(3, -1, 2)
+    x = np.empty((y_hist.shape[0], 4))
+    x[:, 0], x[:, 2] = coef[0, :, 0], coef[0, :, 1]
+    x[:, 1], x[:, 3] = coef[1, :, 0] / ts, coef[1, :, 1] / ts
+    return x
 
 
 def prediction_errors(params: PlantParams, logs: Sequence, ts: float, *, horizons: Sequence[float] = HORIZONS,
-                      window: float = 0.05, stride: float = 0.05, n_sub: int | None = None) -> dict:
+                      window: float = 0.02, stride: float = 0.05, n_sub: int | None = None) -> dict:
     """Absolute prediction errors at each horizon, per channel: ``{h: (n, 2) array}`` [rad].
 
-    Also returns (under ``"_segments"``, ``"_pred"``, ``"_w"``) the windows and the
-    predictions, for figures.
+    Also returns, under ``"_segments"``, ``"_pred"`` and ``"_w"``, the evaluation segments
+    (history of ``_w`` samples, then the predicted part) and the predictions, for figures.
     """
     n_sub = n_sub or default_n_sub(ts)
-    seg, w = _windows(logs, ts, window, max(horizons), stride)
-    head = Segments(v=seg.v[:, : w + 1], y=seg.y[:, : w + 1], log=seg.log, start=seg.start)
-    X = fit_states(params, head, ts, n_sub=n_sub)
-    pred = predict_segments(params, seg, X, ts, n_sub)
+    w = max(2, int(round(window / ts)))
+    k = max(1, int(round(max(horizons) / ts)))
+    seg = make_segments(logs, w + k, stride=max(1, int(round(stride / ts))))
+    ahead = Segments(v=seg.v[:, w:], y=seg.y[:, w:], log=seg.log, start=seg.start + w)
+    x0 = causal_states(seg.y[:, : w + 1], ts)
+    pred = predict_segments(params, ahead, x0, ts, n_sub)
     out: dict = {}
     for h in horizons:
-        k = w + int(round(h / ts))
-        out[h] = np.abs(pred[:, k, :] - seg.y[:, k, :])
-    out["_segments"], out["_pred"], out["_w"] = seg, pred, w
+        j = int(round(h / ts))
+        out[h] = np.abs(pred[:, j, :] - ahead.y[:, j, :])
+    out["_segments"], out["_pred"], out["_w"] = ahead, pred, 0
     return out
 
 

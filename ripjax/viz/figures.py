@@ -413,3 +413,35 @@ def success_map(
     _save_table(path, ["x", "y", "z"],
                 ([f"{x[i]:.6g}", f"{y[j]:.6g}", f"{z[j, i]:.6g}"] for j in range(y.shape[0]) for i in range(x.shape[0])))  # fmt: skip
     return out
+
+
+def prediction_overlay(path: str | Path, t: np.ndarray, measured: np.ndarray, predictions: Mapping[str, tuple],
+                       *, title: str = "") -> Path:
+    """Measured angles against short-horizon model predictions (``ripjax identify``).
+
+    ``t`` (N,), ``measured`` (N, 2) = (theta, alpha) [rad]; ``predictions``: label ->
+    ``(t_windows (W, K), y_windows (W, K, 2))``, each window a prediction from its own
+    initial state (drawn as separate line pieces). Writes the PNG and the CSV behind it.
+    """
+    fig, axes = _figure(2, 1, width=8.0)
+    names = ("theta [rad]", "alpha [rad]")
+    colors = {"measured": "k"}
+    for i, ax in enumerate(axes[:, 0]):
+        ax.plot(t, measured[:, i], color="k", lw=1.0, label="measured")
+        for j, (label, (tw, yw)) in enumerate(predictions.items()):
+            c = colors.get(label, f"C{j}")
+            for w in range(tw.shape[0]):
+                ax.plot(tw[w], yw[w, :, i], color=c, lw=1.2, label=label if w == 0 else None)
+        ax.set_ylabel(names[i])
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(loc="best", fontsize=8)
+    axes[-1, 0].set_xlabel("t [s]")
+    if title:
+        axes[0, 0].set_title(title, fontsize=9)
+    fig.tight_layout()
+    rows = [["measured", f"{ti:.6g}", f"{a:.6g}", f"{b:.6g}"] for ti, (a, b) in zip(t, measured)]
+    for label, (tw, yw) in predictions.items():
+        rows += [[label, f"{tw[w, k]:.6g}", f"{yw[w, k, 0]:.6g}", f"{yw[w, k, 1]:.6g}"]
+                 for w in range(tw.shape[0]) for k in range(tw.shape[1])]
+    _save_table(path, ["series", "t", "theta", "alpha"], rows)
+    return _save(fig, path)

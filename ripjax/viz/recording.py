@@ -66,6 +66,7 @@ __all__ = [
     "record_npz",
     "record_tune",
     "record_sweep",
+    "record_identification",
     "fitness_history",
     "pick_best_median_worst",
     "open_viewer",
@@ -550,3 +551,29 @@ def _component_array(col) -> np.ndarray:
         return np.asarray(vals, dtype=np.float64)
     except (TypeError, ValueError):
         return np.asarray(vals, dtype=object)
+
+
+def record_identification(path: str | Path, log, params, predictions: Mapping[str, tuple], *,
+                          name: str | None = None, spawn: bool = False) -> Path:
+    """A recording of ``ripjax identify``: a held-out log and the models' predictions of it.
+
+    ``log``: a :class:`ripjax.data.Log`; ``params``: the fitted plant (geometry of the 3-D
+    view, which replays the measured angles); ``predictions``: label -> ``(t_windows (W, K),
+    y_windows (W, K, 2))``. Series: the measured log as a rollout (``plots/angles/theta``,
+    ``alpha``, rates from :func:`ripjax.data.estimate_velocity`, the logged voltage under
+    ``plots/input/u``) and ``plots/angles/{theta,alpha}_predicted/LABEL`` (each prediction
+    window's samples, windows back to back).
+    """
+    from ..data import estimate_velocity
+
+    path = Path(path)
+    rec = new_recording(path, name or f"identify {path.stem}")
+    t = np.asarray(log.t, np.float64) - float(log.t[0])
+    x = np.stack([log.theta, estimate_velocity(log.t, log.theta), log.alpha, estimate_velocity(log.t, log.alpha)], 1)
+    log_rollout(rec, {"t": t, "x": x, "u": np.asarray(log.voltage)}, params)
+    for i, ch in enumerate(("theta", "alpha")):
+        for label, (tw, yw) in predictions.items():
+            order = np.argsort(tw.ravel(), kind="stable")
+            _scalar_series(rec, f"plots/angles/{ch}_predicted/{label}", tw.ravel()[order] - float(log.t[0]),
+                           yw[:, :, i].ravel()[order], f"{ch} predicted ({label})")
+    return _finish(rec, path, spawn)

@@ -1,0 +1,122 @@
+"""What ``ripjax identify`` writes: the fitted plant, the report, the posterior, figures.
+
+=====================  ==================================================================
+file                   content
+=====================  ==================================================================
+``params.json``        the fitted plant, every field (``--params`` of every command)
+``report.json``        fit (values, standard errors, 95 % intervals, correlations,
+                       warnings, noise scale, iterations), data (train / held-out logs),
+                       k-step prediction errors of the start and the fit
+``report.md``          the same, short, for people
+``posterior.toml``     the fitted fields' uncertainty as a ``[mvnormal]`` distribution
+                       (``ripjax sweep --dist``, ``ripjax tune --robust M --dist``)
+``heldout.png/.csv``   measured against predicted (100 ms windows) on the first
+                       held-out log
+``identify.rrd``       the same as a Rerun recording (with ``--rerun``)
+=====================  ==================================================================
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..distributions import mvnormal_toml
+from ..params import params_to_dict
+
+__all__ = ["posterior_toml", "report_dict", "report_markdown", "prediction_windows"]
+
+
+def posterior_toml(res) -> str:
+    """The fit's covariance as a ``[mvnormal]`` table: log fields in ``ln value``, linear
+    fields in their own units."""
+    sp = res.space
+    d = np.array([1.0 if s == "log" else u for s, u in zip(sp.scale, sp.unit)])
+    mean = [float(res.z[i]) if s == "log" else float(res.z[i] * u) for i, (s, u) in enumerate(zip(sp.scale, sp.unit))]
+    cov = res.cov_z * np.outer(d, d)
+    cov = 0.5 * (cov + cov.T) + 1e-30 * np.eye(len(mean))
+    head = ("# The uncertainty that the identification leaves (ripjax identify): a joint normal\n"
+            "# over the fitted fields; log fields are log-normal. Use with `ripjax sweep --dist`.\n\n")
+    return head + mvnormal_toml(sp.fields, [s == "log" for s in sp.scale], mean, cov)
+
+
+def report_dict(ident, *, command: str = "", seconds_total: float | None = None) -> dict:
+    r = ident.fit
+    ci = r.intervals()
+    return {
+        "command": command,
+        "fit": {
+            "fields": list(r.space.fields),
+            "scale": list(r.space.scale),
+            "start": {f: float(getattr(ident.start, f)) for f in r.space.fields},
+            "values": r.values(),
+            "se": r.standard_errors(),
+            "ci95": {f: list(v) for f, v in ci.items()},
+            "bounds": {f: [lo, hi] for f, lo, hi in zip(r.space.fields, r.space.lower, r.space.upper)},
+            "at_bound": r.at_bound(),
+            "corr": np.round(r.corr, 4).tolist(),
+            "warnings": r.warnings(),
+            "sigma": r.sigma.tolist(),
+            "cost": r.cost,
+            "iterations": r.n_iter,
+            "converged": r.converged,
+            "segments": r.n_segments,
+            "residuals": r.n_residuals,
+            "sample_time": r.ts,
+            "rk4_steps_per_sample": r.n_sub,
+            "fit_s": ident.seconds,
+        },
+        "data": {"train": list(ident.train), "heldout": list(ident.heldout)},
+        "prediction_errors": {
+            "evaluated_on": "heldout" if ident.heldout else "train (no held-out log: these are fit errors)",
+            "start": ident.errors_start,
+            "fit": ident.errors_fit,
+        },
+        "params": params_to_dict(ident.params),
+        "seconds_total": seconds_total,
+    }
+
+
+def report_markdown(rep: dict) -> str:
+    f = rep["fit"]
+    lines = ["# ripjax identify", "", f"`{rep['command']}`" if rep["command"] else "", "",
+             f"Fitted on {', '.join(f'`{s}`' for s in rep['data']['train'])}; "
+             + (f"held out {', '.join(f'`{s}`' for s in rep['data']['heldout'])}." if rep["data"]["heldout"]
+                else "nothing held out (the errors below are fit errors)."), "",
+             "| field | start | fitted | standard error | 95 % interval |", "|---|---|---|---|---|"]
+    for k in f["fields"]:
+        lo, hi = f["ci95"][k]
+        lines.append(f"| `{k}` | {f['start'][k]:.4g} | {f['values'][k]:.4g} | {f['se'][k]:.2g} | [{lo:.4g}, {hi:.4g}] |")
+    lines += [""] + [f"- warning: {w}" for w in f["warnings"]]
+    lines += ["", f"{f['segments']} segments, {f['iterations']} iterations ({'converged' if f['converged'] else 'NOT converged'}), "
+              f"noise scale ({f['sigma'][0]*1e3:.2f}, {f['sigma'][1]*1e3:.2f}) mrad, fit {f['fit_s']:.1f} s.", "",
+              f"Prediction errors on the {rep['prediction_errors']['evaluated_on']} logs [mrad], start → fit:", "",
+              "| horizon | θ median | θ p90 | α median | α p90 |", "|---|---|---|---|---|"]
+    es, ef = rep["prediction_errors"]["start"], rep["prediction_errors"]["fit"]
+    for h in ef:
+        lines.append(" | ".join([f"| {h}"] + [f"{es[h][c][q]*1e3:.1f} → {ef[h][c][q]*1e3:.1f}"
+                                              for c in ("theta", "alpha") for q in ("median", "p90")]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def prediction_windows(params, log, ts: float, *, horizon: float = 0.1, span: float = 2.0, start: float | None = None):
+    """Back-to-back ``horizon`` predictions over ``span`` seconds of ``log`` (for figures):
+    ``(t (N,), measured (N, 2), t_windows (W, K + 1), y_windows (W, K + 1, 2))``."""
+    from .validate import prediction_errors
+
+    t0 = float(log.t[0]) if start is None else start
+    k0 = max(0, int(round((t0 - float(log.t[0])) / ts)))
+    n = min(log.n - k0, int(round(span / ts)) + 1)
+    piece = log.segment(k0, k0 + n)
+    raw = prediction_errors(params, [piece], ts, horizons=(horizon,), stride=horizon)
+    seg, pred = raw["_segments"], raw["_pred"]
+    tw = piece.t[0] + ts * (seg.start[:, None] + np.arange(seg.y.shape[1])[None, :])
+    y = np.stack([piece.theta, piece.alpha], axis=1)
+    return piece.t, y, tw, pred
+
+
+def write_json(path: Path, obj) -> None:
+    Path(path).write_text(json.dumps(obj, indent=1, default=lambda o: None if isinstance(o, float) and math.isnan(o) else str(o)))
