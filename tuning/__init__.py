@@ -9,16 +9,16 @@ rollouts per jitted call.
   surrogates (optax Adam, clipping, multi-start);
 - :mod:`tuning.runner`: :func:`tune`, chunks, progress callback, result files,
   checkpoints and bit-for-bit resume;
-- :mod:`tuning.cli`: the ``ripjax tune`` subcommand.
+- the ``ripjax tune`` subcommand over them is :mod:`ripjax.cli.tune`.
 
 See ``docs/tuning.md``.
 """
 
 import importlib
 
-# Public names -> their module. Loaded on first access (PEP 562), so that ``ripjax``'s
-# command line, which registers ``tune`` from ``tuning.cli``, does not import optax and
-# the tuners for every other subcommand.
+# Public names -> their module. Loaded on first access (PEP 562), so that importing one
+# module of the package (``ripjax tune`` imports the ones it runs) does not import optax
+# and all the others.
 _WHERE = {
     "FitnessConfig": "fitness", "FitnessError": "fitness", "Problem": "fitness",
     "GAConfig": "ga", "GAError": "ga", "GAState": "ga",

@@ -11,7 +11,7 @@ up and balance, and how well.
   median and worst, for ``ripjax sweep --rerun`` and ``ripjax viz``);
 - :mod:`ripjax.sweep.stats`, :mod:`ripjax.sweep.plot`.
 
-The command line is ``ripjax sweep`` (:mod:`ripjax.sweep_cli`); usage and measured
+The command line is ``ripjax sweep`` (:mod:`ripjax.cli.sweep`); usage and measured
 numbers are in ``docs/sweeps.md``.
 """
 

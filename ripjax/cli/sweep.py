@@ -29,47 +29,45 @@ import time
 import warnings
 from pathlib import Path
 
-from .cli import CliError, _add_plant_args, _int_at_least, _plant, _positive_float, _preset_name
-from .viz_cli import add_recording_args, record_sweep_output, recording_path
-
-__all__ = ["add_sweep_parser"]
+from ._common import (CliError, add_plant_args, add_recording_args, closed_loop, int_at_least, plant, positive_float,
+                      preset_name, recording_path, sweep_sample)  # fmt: skip
 
 
-def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
+def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``sweep`` subcommand to ``ripjax``'s subparsers."""
-    from .distributions import DIST_PRESETS
+    from ..distributions import DIST_PRESETS
 
     p = subparsers.add_parser("sweep", help="Monte Carlo robustness sweep over plant distributions")
-    _add_plant_args(p)
+    add_plant_args(p)
     p.add_argument("--controller", default=None, help="closed loop: lqr, lqg, l1-lqg, or SWINGUP+STABILIZER (energy+lqg)")
     p.add_argument("--config", default=None, metavar="FILE.toml", help="closed-loop settings (ripjax simulate --print-config)")
     d = p.add_mutually_exclusive_group()
     d.add_argument("--dist", default=None, metavar="FILE.toml", help="distribution file (docs/sweeps.md)")
     d.add_argument("--dist-preset", default=None, metavar="NAME", help=f"distribution preset: {', '.join(DIST_PRESETS)}")
     d.add_argument("--print-dist", default=None, metavar="NAME", help="print a distribution preset as TOML")
-    p.add_argument("--n", type=_int_at_least("--n", 1), default=1000, metavar="N", help="number of rollouts (default 1000)")
-    p.add_argument("--chunk", type=_int_at_least("--chunk", 1), default=16384, metavar="N",
+    p.add_argument("--n", type=int_at_least("--n", 1), default=1000, metavar="N", help="number of rollouts (default 1000)")
+    p.add_argument("--chunk", type=int_at_least("--chunk", 1), default=16384, metavar="N",
                    help="rollouts per jitted call (default 16384)")  # fmt: skip
-    p.add_argument("--seed", type=_int_at_least("--seed", 0), default=0, metavar="N")
+    p.add_argument("--seed", type=int_at_least("--seed", 0), default=0, metavar="N")
     p.add_argument("--out", default=None, metavar="DIR", help="write summary.json, samples.*, sensitivity.png here")
-    p.add_argument("--duration", type=_positive_float("--duration"), default=5.0, metavar="S")
-    p.add_argument("--dt", type=_positive_float("--dt"), default=1e-3, metavar="S")
+    p.add_argument("--duration", type=positive_float("--duration"), default=5.0, metavar="S")
+    p.add_argument("--dt", type=positive_float("--dt"), default=1e-3, metavar="S")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32", help="rollout precision (default float32)")
     p.add_argument("--format", choices=("parquet", "csv"), default=None, help="per-sample file (default parquet)")
-    p.add_argument("--bins", type=_int_at_least("--bins", 1), default=10, help="sensitivity bins per entry")
-    p.add_argument("--worst", type=_int_at_least("--worst", 0), default=10, metavar="K", help="worst samples kept")
+    p.add_argument("--bins", type=int_at_least("--bins", 1), default=10, help="sensitivity bins per entry")
+    p.add_argument("--worst", type=int_at_least("--worst", 0), default=10, metavar="K", help="worst samples kept")
     p.add_argument("--no-plot", action="store_true", help="do not write sensitivity.png")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--json", action="store_true", help="print the whole summary as JSON")
-    p.add_argument("--devices", type=_int_at_least("--devices", 1), default=None, metavar="N",
+    p.add_argument("--devices", type=int_at_least("--devices", 1), default=None, metavar="N",
                    help="CPU devices to shard over (default: one per usable core)")  # fmt: skip
     add_recording_args(p)
     p.add_argument("--no-trajectories", action="store_true",
                    help="with --out: do not re-simulate and save best/median/worst.npz")  # fmt: skip
     p.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="jax.distributed coordinator (process 0)")
-    p.add_argument("--num-processes", type=_int_at_least("--num-processes", 1), default=None, metavar="Q")
-    p.add_argument("--process-id", type=_int_at_least("--process-id", 0), default=None, metavar="I")
-    p.set_defaults(func=_cmd_sweep)
+    p.add_argument("--num-processes", type=int_at_least("--num-processes", 1), default=None, metavar="Q")
+    p.add_argument("--process-id", type=int_at_least("--process-id", 0), default=None, metavar="I")
+    p.set_defaults(func=run)
     return p
 
 
@@ -99,7 +97,7 @@ class _Bar:
 
 def _start_jax(args) -> None:
     """Device count and jax.distributed: both must precede any JAX computation."""
-    from .parallel import set_host_device_count
+    from ..parallel import set_host_device_count
 
     dist = (args.coordinator, args.num_processes, args.process_id)
     if any(v is not None for v in dist) and not all(v is not None for v in dist):
@@ -119,8 +117,8 @@ def _start_jax(args) -> None:
         )
 
 
-def _cmd_sweep(args) -> int:
-    from .distributions import DistributionError, dist_preset, dist_preset_text, load_dist
+def run(args) -> int:
+    from ..distributions import DistributionError, dist_preset, dist_preset_text, load_dist
 
     try:
         if args.print_dist:
@@ -138,18 +136,16 @@ def _cmd_sweep(args) -> int:
     rec_path = recording_path(args)  # a bad --rerun is refused before the sweep runs
     _start_jax(args)
 
-    from .closed_loop import build, load_config
-    from .sweep import run_sweep
+    from ..sweep import run_sweep
 
-    model = _plant(args)
-    config = load_config(args.config) if args.config else None
-    cl = build(args.controller, model, config, preset_name=_preset_name(args), dt=args.dt, source=args.config or "config")
+    model = plant(args)
+    cl = closed_loop(args, model, dt=args.dt)
     try:
         res = run_sweep(
             cl, model, dist, n=args.n, chunk=args.chunk, seed=args.seed, duration=args.duration, dt=args.dt,
             dtype=args.dtype, out=args.out, fmt=args.format, progress=None if args.no_progress else _Bar(),
             bins=args.bins, worst=args.worst, plot=not args.no_plot,
-            meta={"preset": _preset_name(args), "params_file": args.params, "config_file": args.config,
+            meta={"preset": preset_name(args), "params_file": args.params, "config_file": args.config,
                   "dist_file": args.dist, "dist_preset": args.dist_preset,
                   "started": time.strftime("%Y-%m-%dT%H:%M:%S")},
         )  # fmt: skip
@@ -159,7 +155,7 @@ def _cmd_sweep(args) -> int:
         return 0
     want_npz = args.out is not None and not args.no_trajectories
     if want_npz or rec_path is not None:
-        from .sweep import save_best_median_worst
+        from ..sweep import save_best_median_worst
 
         reps = save_best_median_worst(res, cl, model, dist, args.out if want_npz else None)
         if want_npz:
@@ -208,3 +204,21 @@ def _print_summary(res: dict, out) -> None:
     if "recording" in res:
         rec = res["recording"]
         print(f"recording of the best, median and worst samples written to {rec} (open it with: rerun {rec})")
+
+
+def record_sweep_output(args, summary: dict, trajectories: dict, plant) -> Path | None:
+    """After ``ripjax sweep``: the recording ``--rerun``/``--spawn`` ask for, of the
+    re-simulated best, median and worst samples (``trajectories``: ``{role: trajectory}``),
+    labelled from ``summary["best_median_worst"]``. Returns the path written."""
+    path = recording_path(args)
+    if path is None:
+        return None
+    from ..viz.recording import record_sweep
+
+    if not trajectories:
+        raise CliError("--rerun: no sample completed, so there is no best, median or worst rollout to record")
+    picks = summary.get("best_median_worst") or {}
+    samples = {role: sweep_sample(tr, picks.get(role)) for role, tr in trajectories.items()}
+    record_sweep(samples, path, params=plant, name=f"sweep {summary['setup']['controller']}",
+                 spawn=bool(getattr(args, "spawn", False)))  # fmt: skip
+    return path

@@ -1,42 +1,8 @@
-"""``ripjax viz`` and the ``--rerun FILE.rrd`` / ``--spawn`` options of other subcommands.
+"""What every ``ripjax`` subcommand shares: the user-error type and its one-line report,
+the plant options ``--preset``/``--params``, argument parsers for numbers, and the
+``--rerun``/``--spawn`` recording of an output (a trajectory or a tune/sweep folder).
 
-::
-
-    ripjax viz FILE.npz [--out FILE.rrd] [--preset NAME | --params FILE] [--e-ref J] [--spawn]
-    ripjax viz DIR      [--out FILE.rrd] [--preset NAME | --params FILE] [--spawn]
-
-``FILE.npz``: a trajectory saved by ``ripjax simulate --out``. The plant (for the drawn
-geometry and the energy) is ``--preset``/``--params``, else the ``.npz``'s own ``params``
-entry (a JSON object of :class:`~ripjax.PlantParams` fields) or ``preset`` entry if it has
-one, else ``qube2``.
-
-``DIR``, by what it holds:
-
-- ``result.json`` (a ``ripjax tune`` output): the best and mean fitness per generation
-  (see :func:`ripjax.viz.recording.fitness_history`) and the best candidate's rollout:
-  ``best.npz`` if present, else re-simulated from the tuner's files (``result.json``'s
-  ``controller``, ``preset`` and ``best`` settings over ``closed_loop.toml``, the nominal
-  plant and the fitness horizon and ``x0`` of ``run.json``), else fitness only;
-- ``summary.json`` (a ``ripjax sweep`` output): the samples ``best.npz``, ``median.npz``,
-  ``worst.npz`` (those present), labelled with their rows of
-  ``summary["best_median_worst"]`` (:func:`sweep_sample`);
-- otherwise every ``*.npz`` trajectory in it, one entity tree each, named by file stem.
-
-The plant of a DIR: ``--preset``/``--params``, else the sweep's nominal plant
-(``summary["setup"]["nominal_plant"]``; each sample is drawn with its sampled fields over
-it), or a ``preset`` name or a full ``params`` object in the JSON file, else ``qube2``. The recording goes to ``--out`` (default:
-``FILE.rrd`` beside the ``.npz``, or ``DIR/recording.rrd``). No viewer is opened unless
-``--spawn`` is given.
-
-``--rerun``/``--spawn`` on other subcommands: :func:`add_recording_args` registers them;
-after the run, :func:`record_simulation` (``simulate``), :func:`record_tune_output`
-(``tune``: the output folder, as ``ripjax viz DIR`` records it) and
-:func:`record_sweep_output` (``sweep``: the re-simulated best, median and worst samples,
-:func:`ripjax.sweep.save_best_median_worst`) write the recording when one was asked for
-(:func:`recording_path`).
-
-Only the standard library is imported here at import time; rerun is imported when a
-recording is written.
+Only the standard library is imported at import time; the library is imported where used.
 """
 
 from __future__ import annotations
@@ -44,13 +10,128 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import tempfile
 from pathlib import Path
 
-from .cli import CliError, _add_plant_args
 
-__all__ = ["add_recording_args", "add_viz_parser", "record_simulation", "record_sweep_output", "record_tune_output",
-           "recording_path", "sweep_sample"]
+class CliError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, no usage dump
+        raise CliError(message)
+
+
+def run_reporting_errors(func, args) -> int:
+    """``func(args)``; a user error (bad argument, parameter or config file) is printed as
+    ``ripjax: error: ...`` on stderr and gives exit status 2."""
+    from ..closed_loop import ConfigError
+    from ..params import ParamsError
+
+    try:
+        return func(args)
+    except (CliError, ParamsError, ConfigError) as e:
+        print(f"ripjax: error: {e}", file=sys.stderr)
+        return 2
+
+
+# ------------------------------------------------------------------ the plant
+
+
+def add_plant_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--preset", default=None, help="parameter preset: qube2 (default), rotpen, thesis")
+    g.add_argument("--params", default=None, metavar="FILE", help="flat JSON or TOML parameter file")
+
+
+def plant(args):
+    from ..params import DEFAULT_PRESET, load_params, preset
+
+    if args.params is not None:
+        return load_params(args.params)
+    return preset(args.preset or DEFAULT_PRESET)
+
+
+def preset_name(args):
+    from ..params import DEFAULT_PRESET
+
+    return None if args.params is not None else (args.preset or DEFAULT_PRESET)
+
+
+def closed_loop(args, p, dt=None):
+    """The closed loop ``--controller`` [``--config``] on plant ``p``."""
+    from ..closed_loop import build, load_config
+
+    config = load_config(args.config) if args.config else None
+    return build(args.controller, p, config, preset_name=preset_name(args), dt=dt, source=args.config or "config")
+
+
+# ------------------------------------------------------------------ numbers
+
+
+def floats(text: str, n: int, what: str) -> list[float]:
+    parts = text.split(",")
+    if len(parts) != n:
+        raise CliError(f"{what} needs {n} comma-separated numbers, got {text!r}")
+    out = []
+    for s in parts:
+        try:
+            v = float(s)
+        except ValueError:
+            raise CliError(f"{what}: {s!r} is not a number") from None
+        if not math.isfinite(v):
+            raise CliError(f"{what}: values must be finite, got {s!r}")
+        out.append(v)
+    return out
+
+
+def positive_float(what: str):
+    def conv(s: str) -> float:
+        try:
+            v = float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what} must be a number, got {s!r}") from None
+        if not (math.isfinite(v) and v > 0):
+            raise argparse.ArgumentTypeError(f"{what} must be a finite number > 0, got {s!r}")
+        return v
+
+    return conv
+
+
+def float_in(what: str, lo: float, hi: float, lo_open: bool = False):
+    """argparse type: a number in ``[lo, hi]`` (``(lo, hi]`` with ``lo_open``)."""
+
+    def conv(s: str) -> float:
+        try:
+            v = float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what} must be a number, got {s!r}") from None
+        ok = math.isfinite(v) and (v > lo if lo_open else v >= lo) and v <= hi
+        if not ok:
+            raise argparse.ArgumentTypeError(f"{what} must be in {'(' if lo_open else '['}{lo}, {hi}], got {s!r}")
+        return v
+
+    return conv
+
+
+def int_at_least(what: str, low: int):
+    """argparse type: an integer >= ``low``, refused with a message naming ``what``."""
+
+    def conv(s: str) -> int:
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what} must be an integer, got {s!r}") from None
+        if v < low:
+            raise argparse.ArgumentTypeError(f"{what} must be an integer >= {low}, got {v}")
+        return v
+
+    return conv
+
+
+# ------------------------------------------------------------------ recordings
 
 
 def add_recording_args(p: argparse.ArgumentParser) -> None:
@@ -73,56 +154,8 @@ def recording_path(args) -> Path | None:
     return None
 
 
-def record_simulation(args, params, t, x, u, extra: dict, config: dict | None = None) -> Path | None:
-    """Write the recording of one ``simulate`` run when ``--rerun``/``--spawn`` ask for one.
-
-    ``config``: the closed loop's resolved configuration; the energy reference is its
-    swing-up's ``e_ref`` when it has one (else ``E_up``). Returns the path written.
-    """
-    path = recording_path(args)
-    if path is None:
-        return None
-    from .viz.recording import record_trajectory
-
-    e_ref = None
-    for table in ("energy", "ebpd"):
-        if config and table in config and "e_ref" in config[table]:
-            e_ref = float(config[table]["e_ref"])
-    traj = {"t": t, "x": x, "u": u, "extra": extra}
-    name = f"simulate {args.controller}"
-    record_trajectory(path, traj, params, e_ref=e_ref, name=name, spawn=bool(getattr(args, "spawn", False)))
-    if not getattr(args, "json", False):
-        print(f"recording written to {path} (open it with: rerun {path})")
-    return path
-
-
-def add_viz_parser(subparsers) -> argparse.ArgumentParser:
-    """Register ``ripjax viz SOURCE`` on the CLI's subparsers."""
-    p = subparsers.add_parser("viz", help="turn a saved trajectory (.npz) or a tune/sweep output into a Rerun recording")
-    p.add_argument("source", metavar="FILE.npz|DIR", help="a simulate --out trajectory, or a tune/sweep output folder")
-    _add_plant_args(p)
-    p.add_argument("--out", default=None, metavar="FILE.rrd", help="recording to write (default beside the source)")
-    p.add_argument("--e-ref", type=float, default=None, metavar="J", help="energy reference to draw [J] (default E_up)")
-    p.add_argument("--spawn", action="store_true", help="open the Rerun viewer on the recording afterwards")
-    p.set_defaults(func=_cmd_viz)
-    return p
-
-
-def record_tune_output(out_dir, args) -> Path | None:
-    """After ``ripjax tune``: the recording ``--rerun``/``--spawn`` ask for, of the output
-    folder ``out_dir`` (as ``ripjax viz out_dir`` makes it: fitness per generation and the
-    best candidate's rollout). ``args`` carries ``rerun``, ``spawn``, ``preset``, ``params``."""
-    path = recording_path(args)
-    if path is None:
-        return None
-    ns = argparse.Namespace(source=str(out_dir), out=str(path), e_ref=None, spawn=bool(getattr(args, "spawn", False)),
-                            preset=getattr(args, "preset", None), params=getattr(args, "params", None))  # fmt: skip
-    _cmd_viz(ns)
-    return path
-
-
 def _plant_for(args, meta: dict | None):
-    from .params import DEFAULT_PRESET, load_params, params_from_dict, preset
+    from ..params import DEFAULT_PRESET, load_params, params_from_dict, preset
 
     if args.params is not None:
         return load_params(args.params)
@@ -170,8 +203,9 @@ def _finite(v):
     return v is not None and isinstance(v, (int, float)) and math.isfinite(v)
 
 
-def _cmd_viz(args) -> int:
-    from .viz import as_trajectory
+def record_source(args) -> int:
+    """``ripjax viz``: the recording of ``args.source`` (a trajectory or a tune/sweep folder)."""
+    from ..viz import as_trajectory
 
     src = Path(args.source)
     if not src.exists():
@@ -182,7 +216,7 @@ def _cmd_viz(args) -> int:
     if e_ref is not None and not math.isfinite(e_ref):
         raise CliError("--e-ref must be finite")
 
-    from .viz import recording as R
+    from ..viz import recording as R
 
     if src.is_file():
         if src.suffix != ".npz":
@@ -262,31 +296,13 @@ def sweep_sample(trajectory, row: dict | None) -> dict:
     return s
 
 
-def record_sweep_output(args, summary: dict, trajectories: dict, plant) -> Path | None:
-    """After ``ripjax sweep``: the recording ``--rerun``/``--spawn`` ask for, of the
-    re-simulated best, median and worst samples (``trajectories``: ``{role: trajectory}``),
-    labelled from ``summary["best_median_worst"]``. Returns the path written."""
-    path = recording_path(args)
-    if path is None:
-        return None
-    from .viz.recording import record_sweep
-
-    if not trajectories:
-        raise CliError("--rerun: no sample completed, so there is no best, median or worst rollout to record")
-    picks = summary.get("best_median_worst") or {}
-    samples = {role: sweep_sample(tr, picks.get(role)) for role, tr in trajectories.items()}
-    record_sweep(samples, path, params=plant, name=f"sweep {summary['setup']['controller']}",
-                 spawn=bool(getattr(args, "spawn", False)))  # fmt: skip
-    return path
-
-
 def _best_rollout(src: Path, result: dict, problem: dict, plant):
     """The best candidate of a ``ripjax tune`` output, simulated on the nominal plant."""
     import jax
     import jax.numpy as jnp
 
-    from .closed_loop import build, load_config
-    from .rollout import RolloutConfig, rollout
+    from ..closed_loop import build, load_config
+    from ..rollout import RolloutConfig, rollout
 
     config = load_config(src / "closed_loop.toml") if (src / "closed_loop.toml").is_file() else {}
     for name, value in dict(result["best"]).items():

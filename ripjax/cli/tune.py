@@ -15,8 +15,9 @@ pendulum cannot be swung up within +-10 V at all (even bang-bang pumping saturat
 of the upright energy, ``tests/test_swingup.py``), and no PD gains beat bang-bang, so a
 swing-up tuning problem on qube2 has no solution to find.
 
-:func:`add_tune_parser` registers the subcommand on ``ripjax``'s parser
-(``ripjax/cli.py``); bad arguments raise :class:`ripjax.cli.CliError` (exit 2, one line).
+:func:`add_parser` registers the subcommand on ``ripjax``'s parser; bad arguments raise
+:class:`ripjax.cli._common.CliError` (exit 2, one line). The tuners are the library package
+``tuning``.
 """
 
 from __future__ import annotations
@@ -24,16 +25,13 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import math
 import os
 import sys
 import time
 import warnings
 from pathlib import Path
 
-from ripjax.cli import _int_at_least
-
-__all__ = ["add_tune_parser", "cache_dir", "enable_compilation_cache", "TUNE_DEFAULT_PRESET"]
+from ._common import CliError, add_recording_args, float_in, floats, int_at_least, recording_path, record_source
 
 TUNE_DEFAULT_PRESET = "rotpen"
 _T_IMPORT = time.time()
@@ -71,33 +69,13 @@ def enable_compilation_cache(path: Path | None = None) -> Path:
     return path
 
 
-def _error(msg: str):
-    from ripjax.cli import CliError
-
-    return CliError(msg)
-
-
-def _float_in(what: str, lo: float, hi: float, lo_open: bool = False):
-    def conv(s: str) -> float:
-        try:
-            v = float(s)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{what} must be a number, got {s!r}") from None
-        ok = math.isfinite(v) and (v > lo if lo_open else v >= lo) and v <= hi
-        if not ok:
-            raise argparse.ArgumentTypeError(f"{what} must be in {'(' if lo_open else '['}{lo}, {hi}], got {s!r}")
-        return v
-
-    return conv
-
-
 # options that define a run; --resume takes them from the run directory instead
 _RUN_OPTIONS = ("preset", "params", "controller", "config", "space", "space_preset", "method", "pop", "gens",
                 "robust", "reduce", "cvar_beta", "seed", "precision", "duration", "x0", "chunk", "elite",
                 "crossover_fraction", "selection", "crossover", "mutation_scale", "lr", "out")  # fmt: skip
 
 
-def add_tune_parser(subparsers) -> argparse.ArgumentParser:
+def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``tune`` on ``subparsers`` (from ``ArgumentParser.add_subparsers``)."""
     p = subparsers.add_parser(
         "tune",
@@ -118,41 +96,39 @@ def add_tune_parser(subparsers) -> argparse.ArgumentParser:
     s.add_argument("--space", default=None, metavar="FILE.toml", help="search space: [table] key = [low, high, 'lin'|'log']")
     s.add_argument("--space-preset", default=None, help="thesis (default) or wide")
     p.add_argument("--method", default=None, choices=("ga", "grad"), help="ga (default) or grad")
-    p.add_argument("--pop", type=_int_at_least("--pop", 1), default=None, metavar="N",
+    p.add_argument("--pop", type=int_at_least("--pop", 1), default=None, metavar="N",
                    help="GA population (default 30; >= 2) or gradient starts (default 8)")
-    p.add_argument("--gens", type=_int_at_least("--gens", 0), default=None, metavar="N",
+    p.add_argument("--gens", type=int_at_least("--gens", 0), default=None, metavar="N",
                    help="GA generations (default 20) or gradient steps (default 100)")
-    p.add_argument("--robust", type=_int_at_least("--robust", 1), default=None, metavar="M",
+    p.add_argument("--robust", type=int_at_least("--robust", 1), default=None, metavar="M",
                    help="number of perturbed plants + initial states per candidate (default 1: nominal)")
     p.add_argument("--reduce", default=None, choices=("mean", "cvar"), help="batch fitness: mean (default) or cvar")
-    p.add_argument("--cvar-beta", type=_float_in("--cvar-beta", 0.0, 1.0, lo_open=True), default=None, metavar="B",
+    p.add_argument("--cvar-beta", type=float_in("--cvar-beta", 0.0, 1.0, lo_open=True), default=None, metavar="B",
                    help="CVaR tail fraction (default 0.2)")
-    p.add_argument("--seed", type=_int_at_least("--seed", 0), default=None, metavar="N", help="seed (default 0)")
+    p.add_argument("--seed", type=int_at_least("--seed", 0), default=None, metavar="N", help="seed (default 0)")
     p.add_argument("--precision", default=None, choices=("float64", "float32"),
                    help="rollout precision of the search (default float64; results rescored in float64)")
-    p.add_argument("--duration", type=_float_in("--duration", 0.0, 1e4, lo_open=True), default=None, metavar="S",
+    p.add_argument("--duration", type=float_in("--duration", 0.0, 1e4, lo_open=True), default=None, metavar="S",
                    help="horizon [s] (default 5)")
     p.add_argument("--x0", default=None, metavar="TH,THD,AL,ALD", help="initial state (default 0,0,0.05,0)")
-    p.add_argument("--chunk", type=_int_at_least("--chunk", 1), default=None, metavar="N",
+    p.add_argument("--chunk", type=int_at_least("--chunk", 1), default=None, metavar="N",
                    help="generations (steps) per jitted call, progress updates between (default ~G/10)")
-    p.add_argument("--elite", type=_int_at_least("--elite", 0), default=None, metavar="E",
+    p.add_argument("--elite", type=int_at_least("--elite", 0), default=None, metavar="E",
                    help="GA elite count (default ceil(0.05 pop))")
-    p.add_argument("--crossover-fraction", type=_float_in("--crossover-fraction", 0.0, 1.0), default=None, metavar="F",
+    p.add_argument("--crossover-fraction", type=float_in("--crossover-fraction", 0.0, 1.0), default=None, metavar="F",
                    help="GA crossover fraction (default 0.8)")
     p.add_argument("--selection", default=None, choices=("stochastic_uniform", "tournament"))
     p.add_argument("--crossover", default=None, choices=("scattered", "arithmetic"))
-    p.add_argument("--mutation-scale", type=_float_in("--mutation-scale", 0.0, 10.0), default=None, metavar="S",
+    p.add_argument("--mutation-scale", type=float_in("--mutation-scale", 0.0, 10.0), default=None, metavar="S",
                    help="GA Gaussian mutation scale in the normalized space (default 0.2)")
-    p.add_argument("--lr", type=_float_in("--lr", 0.0, 1e3, lo_open=True), default=None,
+    p.add_argument("--lr", type=float_in("--lr", 0.0, 1e3, lo_open=True), default=None,
                    help="gradient tuner Adam learning rate (default 0.05)")
     p.add_argument("--out", default=None, metavar="DIR", help="output directory (default runs/tune-<time>)")
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR from its checkpoint")
     p.add_argument("--json", action="store_true", help="print result.json instead of a summary")
     p.add_argument("--no-cache", action="store_true", help="do not use JAX's persistent compilation cache")
-    from ripjax.viz_cli import add_recording_args
-
     add_recording_args(p)
-    p.set_defaults(func=_cmd_tune)
+    p.set_defaults(func=run)
     return p
 
 
@@ -184,26 +160,25 @@ class _Bar:
 
 def _resolve(args):
     """(problem, method, ga_cfg, grad_cfg, seed, chunk, out_dir, resume) from ``args``."""
-    from ripjax.cli import _floats
-    from ripjax.closed_loop import build, load_config
-    from ripjax.params import load_params, params_from_dict, preset
+    from tuning.fitness import FitnessConfig, FitnessError, Problem
+    from tuning.ga import GAConfig, GAError
+    from tuning.grad import GradConfig, GradError
+    from tuning.space import SpaceError, load_space, space_from_dict, space_preset
 
-    from .fitness import FitnessConfig, FitnessError, Problem
-    from .ga import GAConfig, GAError
-    from .grad import GradConfig, GradError
-    from .space import SpaceError, load_space, space_from_dict, space_preset
+    from ..closed_loop import build, load_config
+    from ..params import load_params, params_from_dict, preset
 
     try:
         if args.resume is not None:
             given = [o for o in _RUN_OPTIONS if getattr(args, o) is not None]
             if given:
-                raise _error(f"--resume DIR continues the run stored in DIR with its own settings; drop "
+                raise CliError(f"--resume DIR continues the run stored in DIR with its own settings; drop "
                              f"--{given[0].replace('_', '-')}")  # fmt: skip
             run_file = Path(args.resume) / "run.json"
             try:
                 run = json.loads(run_file.read_text())
             except OSError:
-                raise _error(f"--resume: {args.resume!r} has no run.json (not a tuning run directory)") from None
+                raise CliError(f"--resume: {args.resume!r} has no run.json (not a tuning run directory)") from None
             d = run["problem"]
             plant = params_from_dict(d["plant"], source=str(run_file))
             loop = build(d["controller"], plant, d["closed_loop_config"], preset_name=d["preset"], source=str(run_file))
@@ -218,7 +193,7 @@ def _resolve(args):
             ga_cfg = GAConfig(**run["ga"]) if run["ga"] else GAConfig()
             grad_cfg = GradConfig()
             if run["grad"]:
-                from .grad import Surrogate
+                from tuning.grad import Surrogate
 
                 g = dict(run["grad"])
                 grad_cfg = GradConfig(**{**g, "surrogate": Surrogate(**g["surrogate"])})
@@ -248,13 +223,13 @@ def _resolve(args):
         if args.duration is not None:
             kw["duration"] = args.duration
         if args.x0 is not None:
-            kw["x0"] = tuple(_floats(args.x0, 4, "--x0"))
+            kw["x0"] = tuple(floats(args.x0, 4, "--x0"))
         fcfg = FitnessConfig(**kw)
         problem = Problem(loop, space, plant, fcfg, preset_name=preset_name)
         method = args.method or "ga"
         if method == "ga":
             if args.pop is not None and args.pop < 2:
-                raise _error(f"--pop (the GA population) must be an integer >= 2, got {args.pop}")
+                raise CliError(f"--pop (the GA population) must be an integer >= 2, got {args.pop}")
             ga_kw = {"pop_size": 30 if args.pop is None else args.pop, "generations": 20 if args.gens is None else args.gens}
             for a, k in (("elite", "elite_count"), ("crossover_fraction", "crossover_fraction"),
                          ("selection", "selection"), ("crossover", "crossover"), ("mutation_scale", "mutation_scale")):  # fmt: skip
@@ -264,7 +239,7 @@ def _resolve(args):
         else:
             for a in ("elite", "crossover_fraction", "selection", "crossover", "mutation_scale"):
                 if getattr(args, a) is not None:
-                    raise _error(f"--{a.replace('_', '-')} is a GA option; not with --method grad")
+                    raise CliError(f"--{a.replace('_', '-')} is a GA option; not with --method grad")
             gkw = {"starts": 8 if args.pop is None else args.pop, "steps": 100 if args.gens is None else args.gens}
             if args.lr is not None:
                 gkw["learning_rate"] = args.lr
@@ -272,23 +247,23 @@ def _resolve(args):
                 gkw["eval_every"] = args.chunk
             ga_cfg, grad_cfg = GAConfig(), GradConfig(**gkw)
         if method == "ga" and args.lr is not None:
-            raise _error("--lr is a gradient-tuner option; not with --method ga")
+            raise CliError("--lr is a gradient-tuner option; not with --method ga")
         seed = 0 if args.seed is None else args.seed
         out = Path(args.out) if args.out else Path("runs") / time.strftime(f"tune-%Y%m%d-%H%M%S-{method}-seed{seed}")
         return problem, method, ga_cfg, grad_cfg, seed, args.chunk, out, False
     except (SpaceError, FitnessError, GAError, GradError) as e:
-        raise _error(str(e)) from None
+        raise CliError(str(e)) from None
 
 
-def _cmd_tune(args) -> int:
-    from ripjax.parallel import set_host_device_count
+def run(args) -> int:
+    from ..parallel import set_host_device_count
 
     with warnings.catch_warnings():  # too late when JAX already runs in this process (tests): keep what is there
         warnings.simplefilter("ignore")
         set_host_device_count()
     if not args.no_cache:
         enable_compilation_cache()
-    from .runner import TuneError, tune
+    from tuning.runner import TuneError, tune
 
     problem, method, ga_cfg, grad_cfg, seed, chunk, out, resume = _resolve(args)
     total = ga_cfg.generations if method == "ga" else grad_cfg.steps
@@ -297,7 +272,7 @@ def _cmd_tune(args) -> int:
         res = tune(problem, method=method, ga=ga_cfg, grad=grad_cfg, seed=seed, chunk=chunk, progress_fn=bar,
                    out_dir=out, resume=resume)  # fmt: skip
     except TuneError as e:
-        raise _error(str(e)) from None
+        raise CliError(str(e)) from None
     except KeyboardInterrupt:
         done = (out / "checkpoint.npz").exists()
         print(f"\nripjax: interrupted; {'continue with: ripjax tune --resume ' + str(out) if done else 'no chunk finished'}",
@@ -306,9 +281,7 @@ def _cmd_tune(args) -> int:
     wall = process_age()
     res["timing"]["command_wall_s"] = wall
     (out / "result.json").write_text(json.dumps(res, indent=2))
-    if getattr(args, "rerun", None) or getattr(args, "spawn", False):  # recording of the run (ripjax.viz_cli)
-        from ripjax.viz_cli import record_tune_output
-
+    if getattr(args, "rerun", None) or getattr(args, "spawn", False):  # recording of the run
         with contextlib.redirect_stdout(sys.stderr) if args.json else contextlib.nullcontext():
             record_tune_output(out, args)
     if args.json:
@@ -330,3 +303,16 @@ def _cmd_tune(args) -> int:
           f"whole command {wall:.2f} s")  # fmt: skip
     print(f"results in {out}/result.json")
     return 0
+
+
+def record_tune_output(out_dir, args) -> Path | None:
+    """After ``ripjax tune``: the recording ``--rerun``/``--spawn`` ask for, of the output
+    folder ``out_dir`` (as ``ripjax viz out_dir`` makes it: fitness per generation and the
+    best candidate's rollout). ``args`` carries ``rerun``, ``spawn``, ``preset``, ``params``."""
+    path = recording_path(args)
+    if path is None:
+        return None
+    ns = argparse.Namespace(source=str(out_dir), out=str(path), e_ref=None, spawn=bool(getattr(args, "spawn", False)),
+                            preset=getattr(args, "preset", None), params=getattr(args, "params", None))  # fmt: skip
+    record_source(ns)
+    return path

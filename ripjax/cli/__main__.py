@@ -1,0 +1,5 @@
+"""``python -m ripjax.cli``."""
+
+from . import main
+
+raise SystemExit(main())
