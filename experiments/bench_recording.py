@@ -25,7 +25,7 @@ import jax.numpy as jnp
 
 import ripjax
 from ripjax.closed_loop import build
-from ripjax.rollout import RolloutConfig, rollout
+from ripjax.engine import RolloutConfig, rollout
 
 
 def main(argv=None) -> int:

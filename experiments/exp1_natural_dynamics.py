@@ -32,7 +32,7 @@ import numpy as np
 
 import ripjax
 from ripjax.controllers.open_loop import open_loop
-from ripjax.rollout import RolloutConfig, rollout
+from ripjax.engine import RolloutConfig, rollout
 from ripjax.viz import as_trajectory, energy, upright_energy, wrap
 from ripjax.viz import figures as F
 from _results import OUT, write_results  # experiments/_results.py

@@ -36,7 +36,8 @@ import numpy as np
 
 import ripjax
 from ripjax.closed_loop import build
-from ripjax.rollout import RolloutConfig, rollout_batch
+from ripjax.batch import rollout_batch
+from ripjax.engine import RolloutConfig
 from ripjax.viz import figures as F
 from _results import OUT, write_results  # experiments/_results.py
 

@@ -36,7 +36,7 @@ import jax.numpy as jnp  # noqa: E402
 
 import ripjax  # noqa: E402
 from ripjax.closed_loop import build  # noqa: E402
-from ripjax.rollout import RolloutConfig, rollout  # noqa: E402
+from ripjax.engine import RolloutConfig, rollout  # noqa: E402
 from ripjax.viz import figures as F  # noqa: E402
 from tuning import FitnessConfig, GAConfig, Problem, space_preset, tune  # noqa: E402
 from _results import OUT, write_results  # noqa: E402  (experiments/_results.py)

@@ -22,7 +22,8 @@ import numpy as np
 
 import ripjax
 from ripjax.closed_loop import build
-from ripjax.rollout import RolloutConfig, rollout_batch
+from ripjax.batch import rollout_batch
+from ripjax.engine import RolloutConfig
 from _results import write_results  # experiments/_results.py
 
 N_ARM, N_PEND = 9, 9

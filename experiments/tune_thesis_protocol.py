@@ -58,7 +58,8 @@ import numpy as np  # noqa: E402
 import ripjax  # noqa: E402
 from ripjax.closed_loop import build  # noqa: E402
 from ripjax.controllers.swingup import THESIS_PD  # noqa: E402
-from ripjax.rollout import RolloutConfig, rollout_batch  # noqa: E402
+from ripjax.batch import rollout_batch  # noqa: E402
+from ripjax.engine import RolloutConfig  # noqa: E402
 from ripjax.cli.tune import enable_compilation_cache  # noqa: E402
 from tuning.fitness import FitnessConfig, Problem, draw_scenarios  # noqa: E402
 from tuning.ga import GAConfig  # noqa: E402

@@ -33,7 +33,8 @@ from .params import (  # noqa: E402
     params_to_dict,
     preset,
 )
-from .rollout import Metrics, RolloutConfig, RolloutResult, Trajectory, rollout, rollout_batch  # noqa: E402
+from .batch import rollout_batch  # noqa: E402
+from .engine import Metrics, RolloutConfig, RolloutResult, Trajectory, rollout  # noqa: E402
 from .sensors import Sensor  # noqa: E402
 
 __version__ = "0.1.0"

@@ -16,7 +16,7 @@ How:
    first JAX computation (importing :mod:`ripjax` alone does not create the backend);
 2. :func:`sharded_rollout_batch` takes the arguments of :func:`ripjax.rollout_batch`, pads
    the batch (repeating the last sample) to a multiple of the device count, in fact to a
-   multiple of 16 samples per device (``_ALIGN``: XLA vectorizes only kernels whose size
+   multiple of 16 samples per device (``ripjax.batch.ALIGN``: XLA vectorizes only kernels whose size
    it can split into whole vectors), runs ``vmap`` of the same one-rollout simulation
    under :func:`jax.shard_map` on a 1-D mesh over the batch axis, and strips the padding.
    Large per-device batches run as a sequence of chunks (``chunk_size``) so that a step's
@@ -35,7 +35,6 @@ on other backends and has no effect where the CPU lacks the wider registers.
 from __future__ import annotations
 
 import functools
-import importlib
 import os
 import re
 import sys
@@ -49,20 +48,14 @@ from jax.sharding import Mesh, PartitionSpec
 
 from .controllers.base import Controller
 from .params import PlantParams
-from .rollout import ALIGN, RolloutConfig, RolloutResult
+from .batch import ALIGN, AxesKey, batch_keys, pad_batch, resolve_batch
+from .engine import RolloutConfig, RolloutResult, simulate
 from .sensors import Sensor
-
-# The rollout *module* (the package attribute ``ripjax.rollout`` is the function): the
-# runner reuses its one-rollout simulation and batch-axis inference, so that it stays the
-# same computation as rollout_batch.
-_ro = importlib.import_module(".rollout", __package__)
 
 __all__ = ["set_host_device_count", "usable_cores", "sharded_rollout_batch", "device_mesh", "compiled_text"]
 
 _FLAG = "--xla_force_host_platform_device_count"
 _AXIS = "batch"
-# Samples per device (and per chunk) are padded to a multiple of this (see ripjax.rollout.ALIGN).
-_ALIGN = ALIGN
 
 
 def usable_cores() -> int:
@@ -147,7 +140,7 @@ def _runner(vector_width: int | None):
         in_axes = (p_ax, g_ax, x_ax, 0, s_ax)
 
         def one(p, g, x, k, s):
-            return _ro._simulate(cfg, controller, p, g, x, k, s, disturbance)
+            return simulate(cfg, controller, p, g, x, k, s, disturbance)
 
         def local(*args):
             if n_chunks == 1:
@@ -198,7 +191,7 @@ def sharded_rollout_batch(
     """:func:`ripjax.rollout_batch` with the batch split over ``devices`` (default: all local).
 
     Arguments and result are those of :func:`~ripjax.rollout_batch`, and so are the rules
-    for which leaves are batched (one shared implementation, ``rollout._resolve_batch``):
+    for which leaves are batched (one shared implementation, ``ripjax.batch.resolve_batch``):
     a leaf of ``params``, ``x0`` or ``sensor`` with one extra leading axis;
     a leaf of ``gains`` only when ``gains_base`` is given, with one more axis than its
     counterpart there. Results carry the batch axis in front, padding removed. Extra:
@@ -246,18 +239,18 @@ def _prepare(
 ):
     """Batch axes, padding, keys and mesh: the jitted runner and its arguments."""
     x0 = jnp.asarray(x0)
-    (p_ax, g_ax, x_ax, s_ax), b = _ro._resolve_batch(params, gains, x0, sensor, gains_base, "sharded_rollout_batch")
+    (p_ax, g_ax, x_ax, s_ax), b = resolve_batch(params, gains, x0, sensor, gains_base, "sharded_rollout_batch")
     mesh = device_mesh(devices)
     n_dev = mesh.devices.size
     per_dev = -(-b // n_dev)
     n_chunks = 1 if not chunk_size else -(-per_dev // int(chunk_size))
     per_chunk = -(-per_dev // n_chunks)
-    per_chunk = -(-per_chunk // _ALIGN) * _ALIGN
+    per_chunk = -(-per_chunk // ALIGN) * ALIGN
     bp = n_dev * n_chunks * per_chunk
-    params, gains, x0, keys, sensor = _ro._pad_batch((p_ax, g_ax, x_ax, s_ax), b, bp, params, gains, x0,
-                                                     _ro.batch_keys(key, b), sensor)  # fmt: skip
+    params, gains, x0, keys, sensor = pad_batch((p_ax, g_ax, x_ax, s_ax), b, bp, params, gains, x0,
+                                                batch_keys(key, b), sensor)  # fmt: skip
     if mesh.devices.flat[0].platform != "cpu":
         vector_width = None
-    axes = _ro._AxesKey((p_ax, g_ax, x_ax, s_ax))
+    axes = AxesKey((p_ax, g_ax, x_ax, s_ax))
     call_args = (cfg, controller, params, gains, x0, keys, sensor, disturbance, axes, mesh, n_chunks)
     return _runner(vector_width), call_args, b, bp

@@ -11,7 +11,7 @@ from ripjax.closed_loop import ConfigError, build
 from ripjax.controllers import Controller
 from ripjax.controllers.l1 import l1_design, l1_norm, l1_norm_condition
 from ripjax.controllers.lqg import lqr_design
-from ripjax.rollout import RolloutConfig, rollout
+from ripjax.engine import RolloutConfig, rollout
 
 CFG = RolloutConfig(duration=5.0, ctrl_every=2)
 X0 = jnp.array([0.0, 0.0, np.pi + 0.2, 0.0])

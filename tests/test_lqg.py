@@ -21,7 +21,7 @@ from ripjax.controllers.lqg import (
     lqr_gains,
 )
 from ripjax.linear import C_ANGLES, analytic_linearization
-from ripjax.rollout import RolloutConfig, rollout
+from ripjax.engine import RolloutConfig, rollout
 from ripjax.sensors import QUBE2_COUNTS, Sensor
 
 TILT = np.deg2rad(15.66)  # the thesis's disturbance

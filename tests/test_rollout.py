@@ -8,7 +8,8 @@ import pytest
 import ripjax
 from ripjax.closed_loop import build
 from ripjax.controllers import Controller
-from ripjax.rollout import RolloutConfig, _rollout_jit, rollout, rollout_batch
+from ripjax.batch import rollout_batch
+from ripjax.engine import RolloutConfig, _rollout_jit, rollout
 
 X_NEAR_UP = jnp.array([0.0, 0.0, np.pi - 0.05, 0.0])
 

@@ -9,7 +9,11 @@ import ripjax
 from ripjax.closed_loop import build
 from ripjax.controllers import Controller
 from ripjax.controllers.swingup import energy, energy_acceleration
-from ripjax.rollout import RolloutConfig, rollout, rollout_batch
+from ripjax.batch import rollout_batch
+
+
+# --- Astrom & Furuta (2000): one swing suffices iff n = a_max / g > 4/3 ----------------
+from ripjax.engine import RolloutConfig, rollout
 
 
 # --- Astrom & Furuta (2000): one swing suffices iff n = a_max / g > 4/3 ----------------

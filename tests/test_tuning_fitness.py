@@ -9,7 +9,7 @@ import pytest
 
 import ripjax
 from ripjax.closed_loop import build
-from ripjax.rollout import RolloutConfig, rollout
+from ripjax.engine import RolloutConfig, rollout
 from tuning.fitness import FitnessConfig, FitnessError, Problem, draw_scenarios
 from tuning.space import space_preset
 

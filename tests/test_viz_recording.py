@@ -10,7 +10,7 @@ import pytest
 
 import ripjax
 from ripjax.closed_loop import build
-from ripjax.rollout import RolloutConfig, rollout
+from ripjax.engine import RolloutConfig, rollout
 from ripjax.viz import as_trajectory, wrap
 from ripjax.viz import recording as R
 

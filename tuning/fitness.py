@@ -7,19 +7,19 @@ fixed set of M *scenarios* (plant, initial state) of a per-rollout cost
 .. math::
     J = \sum_k w_k\, m_k + P_{fail}\,[\text{not success}] + P_{div}\,[\text{diverged}],
 
-where the :math:`m_k` are :class:`ripjax.rollout.Metrics` fields over the horizon
+where the :math:`m_k` are :class:`ripjax.engine.Metrics` fields over the horizon
 (default: only ``iae_alpha = \int_0^T |\mathrm{wrap}(\alpha - \pi)|\,dt``, by trapezoidal
 integration as the thesis does; also available ``iae_theta``, ``ise_alpha``,
 ``itae_alpha``, ``u_energy``, ...).
 
 Penalty (finite, documented). ``success`` means: not diverged and inside the thesis's
 4 degree band around the upright over the last ``success_window`` (1 s) of the horizon
-(:class:`ripjax.rollout.Metrics`). Defaults: :math:`P_{fail} = \pi T` and
+(:class:`ripjax.engine.Metrics`). Defaults: :math:`P_{fail} = \pi T` and
 :math:`P_{div} = \pi T` (``T`` the horizon). Since :math:`|\mathrm{wrap}(\alpha-\pi)| \le \pi`,
 ``iae_alpha <= pi T`` for every rollout; with the default weights every successful
 rollout therefore scores below every failed one, and every failed one at most
 :math:`2\pi T`, below every diverged one (at least :math:`2\pi T`). A diverged rollout is
-frozen at its last good state and its integrals stop (``ripjax.rollout``), so its IAE is
+frozen at its last good state and its integrals stop (``ripjax.engine``), so its IAE is
 finite and the penalty is what ranks it last. All costs stay finite: the GA's averages
 and the CVaR are well defined.
 
@@ -37,7 +37,7 @@ Reduction over the M costs: ``mean``, or ``cvar`` -- the conditional value at ri
 (``cvar_beta``, default 0.2).
 
 Speed. :meth:`Problem.fitness` evaluates N candidates as N*M rollouts of
-:func:`ripjax.rollout.simulate` under one ``vmap``; for large batches it splits them over
+:func:`ripjax.engine.simulate` under one ``vmap``; for large batches it splits them over
 the local devices with ``jax.shard_map`` (on CPU one XLA host device per core, see
 :mod:`ripjax.parallel`); the GA calls it inside its generation ``lax.scan``. ``dtype =
 "float32"`` runs the rollouts in single precision (about 1.7x faster on CPU); reported
@@ -57,7 +57,7 @@ from jax.sharding import Mesh, PartitionSpec
 
 from ripjax.closed_loop import ClosedLoop
 from ripjax.params import PlantParams
-from ripjax.rollout import Metrics, RolloutConfig, simulate
+from ripjax.engine import Metrics, RolloutConfig, simulate
 
 from .space import SearchSpace, check_space, gains_writer
 
@@ -86,7 +86,7 @@ class FitnessConfig:
     perturb_fields: the :class:`~ripjax.params.PlantParams` fields perturbed; x0_spread:
     half-widths of the initial-state perturbations; dtype: ``"float64"`` or ``"float32"``
     for the search (reports are rescored in float64); scenario_seed: seed of the scenario
-    draw; success_window [s]: see :class:`ripjax.rollout.RolloutConfig`.
+    draw; success_window [s]: see :class:`ripjax.engine.RolloutConfig`.
     """
 
     duration: float = 5.0
@@ -199,7 +199,7 @@ class Problem:
     ``ctrl_dt`` sets the controller sample. :meth:`fitness` maps normalized candidates
     ``(N, dim)`` to fitness ``(N,)`` and is pure and traceable (call it inside ``jit``);
     :meth:`costs` gives the ``(N, M)`` per-rollout costs and :meth:`metrics` the
-    :class:`~ripjax.rollout.Metrics` with axes ``(N, M)``.
+    :class:`~ripjax.engine.Metrics` with axes ``(N, M)``.
 
     ``devices``: the devices the rollouts are spread over when a batch has at least
     ``shard_min`` rollouts (default: all local devices; on CPU one per core once

@@ -259,9 +259,9 @@ def _segment_len(n_ticks: int, want: int) -> int:
 def smooth_cost(problem: Problem, z, plant, x0, *, surrogate: Surrogate = Surrogate(), segment: int = 50, key=None):
     """Surrogate per-rollout cost of candidate ``z`` (normalized, ``(dim,)``) on one scenario.
 
-    The same rollout as :func:`ripjax.rollout.simulate` (RK4 at ``dt``, the controller
+    The same rollout as :func:`ripjax.engine.simulate` (RK4 at ``dt``, the controller
     every ``ctrl_every`` steps with a zero-order hold, the same divergence freeze, the
-    trapezoidal integrals of :class:`~ripjax.rollout.Metrics`), with the surrogate
+    trapezoidal integrals of :class:`~ripjax.engine.Metrics`), with the surrogate
     controller, returning :math:`\\sum_k w_k m_k` (no penalty). Differentiable in ``z``;
     memory bounded by checkpointed segments (module docstring).
     """

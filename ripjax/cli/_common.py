@@ -302,7 +302,7 @@ def _best_rollout(src: Path, result: dict, problem: dict, plant):
     import jax.numpy as jnp
 
     from ..closed_loop import build, load_config
-    from ..rollout import RolloutConfig, rollout
+    from ..engine import RolloutConfig, rollout
 
     config = load_config(src / "closed_loop.toml") if (src / "closed_loop.toml").is_file() else {}
     for name, value in dict(result["best"]).items():

@@ -47,7 +47,7 @@ def run(args) -> int:
 
     from ..closed_loop import config_to_toml, default_config, parse_name
     from ..controllers.open_loop import parse_input_spec
-    from ..rollout import RolloutConfig, rollout
+    from ..engine import RolloutConfig, rollout
 
     p = plant(args)
     if args.print_config:

@@ -51,8 +51,8 @@ def replay_samples(
 
     Returns, per index, a dict: ``index``, ``values`` (the sampled entries and derived
     fields, floats), ``accepted``, ``plant`` (the simulated :class:`~ripjax.PlantParams`,
-    floats), ``cfg`` (the :class:`~ripjax.rollout.RolloutConfig`) and ``result`` (the
-    :class:`~ripjax.rollout.RolloutResult` on the host, trajectory included). A rejected
+    floats), ``cfg`` (the :class:`~ripjax.engine.RolloutConfig`) and ``result`` (the
+    :class:`~ripjax.engine.RolloutResult` on the host, trajectory included). A rejected
     sample is simulated on the nominal plant, as in the sweep.
     """
     if dtype not in ("float32", "float64"):

@@ -3,7 +3,7 @@ r"""The sweep runner: sample, simulate and reduce in chunks, sharded over device
 Pipeline. The ``n`` samples are cut into chunks of ``L`` consecutive global indices. One
 chunk is **one jitted call** that, for every index ``i`` in it, draws the sample
 (:meth:`ripjax.distributions.ResolvedSpec.sample` with ``fold_in(key(seed), i)``), builds
-and checks the plant, simulates the closed loop (:func:`ripjax.rollout.simulate`) and
+and checks the plant, simulates the closed loop (:func:`ripjax.engine.simulate`) and
 returns the sampled values and metrics. Nothing in a chunk depends on the chunk's size or
 position, so neither does any sample.
 
@@ -54,7 +54,7 @@ from ..closed_loop import ClosedLoop, parse_name
 from ..distributions import Choice, DistSpec, ResolvedSpec, Uniform
 from ..parallel import device_mesh
 from ..params import PlantParams
-from ..rollout import Metrics, RolloutConfig, simulate
+from ..engine import Metrics, RolloutConfig, simulate
 from ..sensors import Sensor
 from .summary import OnlineSummary, jsonable
 from .writer import SampleWriter, have_pyarrow
@@ -104,7 +104,7 @@ def _cast_floats(tree, dtype):
 def _sample_setup(spec: ResolvedSpec, dtype, with_sensor: bool):
     """``setup(idx, base_sensor, key) -> (vals, ok, code, simulate_args)``: the sample with
     global index ``idx``, drawn from ``fold_in(key, idx)``, and the arguments after
-    ``(cfg, controller)`` that :func:`ripjax.rollout.simulate` gets for it (``gains`` is
+    ``(cfg, controller)`` that :func:`ripjax.engine.simulate` gets for it (``gains`` is
     left out: ``simulate_args`` is ``(plant, x0, key, sensor, disturbance)``)."""
     base = spec.base_params()
 
@@ -146,7 +146,7 @@ def _sample_setup(spec: ResolvedSpec, dtype, with_sensor: bool):
 def _one_sample(cfg, controller, spec: ResolvedSpec, dtype, with_sensor: bool):
     """``one(idx, gains, base_sensor, key) -> outputs`` of the sample with global index ``idx``
     (with ``cfg.save_every`` set, also its simulated ``plant`` and its ``result``, the
-    whole :class:`~ripjax.rollout.RolloutResult`)."""
+    whole :class:`~ripjax.engine.RolloutResult`)."""
     setup = _sample_setup(spec, dtype, with_sensor)
 
     def one(idx, gains, bsens, key):
