@@ -25,7 +25,7 @@ import jax.numpy as jnp
 
 import ripjax
 from ripjax.closed_loop import build
-from ripjax.engine import RolloutConfig, rollout
+from ripjax.engine import rollout
 
 
 def main(argv=None) -> int:
@@ -34,7 +34,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     p = ripjax.preset("rotpen")
     cl = build("energy+l1-lqg", p, {"timing": {"ctrl_dt": 1e-3}}, preset_name="rotpen")
-    cfg = RolloutConfig(duration=10.0, dt=1e-3, ctrl_every=1, save_every=1)
+    cfg = cl.rollout_config(10.0, dt=1e-3, save_every=1)
     res = jax.block_until_ready(rollout(p, cl.controller, cl.gains, jnp.zeros(4), cfg))  # not timed
     tr = res.trajectory
     n = int(tr.t.shape[0])

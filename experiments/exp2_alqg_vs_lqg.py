@@ -37,7 +37,6 @@ import numpy as np
 import ripjax
 from ripjax.closed_loop import build
 from ripjax.batch import rollout_batch
-from ripjax.engine import RolloutConfig
 from ripjax.viz import figures as F
 from _results import OUT, write_results  # experiments/_results.py
 
@@ -69,12 +68,11 @@ def run(preset: str) -> dict:
     batch, mp, ma = plants(p, masses)
     n = mp.shape[0]
     x0 = jnp.tile(jnp.asarray([0.0, 0.0, np.pi + TILT, 0.0]), (n, 1))
-    cfg = RolloutConfig(duration=DURATION, ctrl_every=2, save_every=SAVE_EVERY)
     out = {"masses": masses, "nominal": {"m_p": float(p.m_p), "m_a": float(p.m_a)}, "loops": {}}
     trajs = {}
     for label, name in LOOPS.items():
         cl = build(name, p, {"sensor": SENSOR}, preset_name=preset)
-        res = rollout_batch(batch, cl.controller, cl.gains, x0, cfg, sensor=cl.sensor, key=jax.random.key(0))
+        res = rollout_batch(batch, cl.controller, cl.gains, x0, cl.rollout_config(DURATION, save_every=SAVE_EVERY), sensor=cl.sensor, key=jax.random.key(0))
         m = jax.tree_util.tree_map(np.asarray, res.metrics)
         tr = jax.tree_util.tree_map(np.asarray, res.trajectory)
         trajs[label] = tr

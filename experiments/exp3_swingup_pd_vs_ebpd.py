@@ -45,7 +45,7 @@ import numpy as np
 import ripjax
 from ripjax.closed_loop import build
 from ripjax.controllers.swingup import THESIS_PD
-from ripjax.engine import RolloutConfig, rollout
+from ripjax.engine import rollout
 from ripjax.viz import as_trajectory, energy, upright_energy, wrap
 from ripjax.viz import figures as F
 from _results import OUT, write_results  # experiments/_results.py
@@ -109,7 +109,7 @@ def loops(p, preset: str, gains: dict) -> dict:
 
 
 def simulate(p, cl):
-    cfg = RolloutConfig(duration=DURATION, ctrl_every=int(round(cl.ctrl_dt / 1e-3)), save_every=1)
+    cfg = cl.rollout_config(DURATION, save_every=1)
     res = rollout(p, cl.controller, cl.gains, jnp.asarray(X0, jnp.float64), cfg)
     return res, as_trajectory(res)
 

@@ -36,7 +36,7 @@ import jax.numpy as jnp  # noqa: E402
 
 import ripjax  # noqa: E402
 from ripjax.closed_loop import build  # noqa: E402
-from ripjax.engine import RolloutConfig, rollout  # noqa: E402
+from ripjax.engine import rollout  # noqa: E402
 from ripjax.viz import figures as F  # noqa: E402
 from tuning import FitnessConfig, GAConfig, Problem, space_preset, tune  # noqa: E402
 from _results import OUT, write_results  # noqa: E402  (experiments/_results.py)
@@ -58,7 +58,7 @@ def run(preset: str) -> dict:
     table = CONTROLLER.split("+")[0]
     gains = {k.split(".", 1)[1]: v for k, v in result["best"].items() if k.startswith(f"{table}.")}
     best = build(CONTROLLER, p, {table: gains}, preset_name=preset)
-    cfg = RolloutConfig(duration=fit.duration, dt=fit.dt, ctrl_every=int(round(best.ctrl_dt / fit.dt)), save_every=1)
+    cfg = best.rollout_config(fit.duration, dt=fit.dt, save_every=1)
     res = rollout(p, best.controller, best.gains, jnp.asarray(fit.x0, jnp.float64), cfg)
     h = result["history"]
     F.ga_convergence(h["best"], h["mean"], OUT / f"exp4_{preset}_ga", thesis_best=THESIS_BEST, thesis_mean=THESIS_MEAN,

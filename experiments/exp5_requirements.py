@@ -36,7 +36,7 @@ import numpy as np
 import ripjax
 from ripjax.closed_loop import build
 from ripjax.batch import rollout_batch
-from ripjax.engine import RolloutConfig, rollout
+from ripjax.engine import rollout
 from ripjax.viz import as_trajectory, wrap
 from ripjax.viz import figures as F
 from _results import OUT, write_results  # experiments/_results.py
@@ -59,7 +59,7 @@ def balance(preset: str, loop: str, signs=(1.0, -1.0)) -> tuple[list, object]:
     p = ripjax.preset(preset)
     cl = build(loop, p, {"sensor": SENSOR}, preset_name=preset)
     x0 = jnp.asarray([[0.0, 0.0, np.pi + s * TILT, 0.0] for s in signs])
-    cfg = RolloutConfig(duration=5.0, ctrl_every=int(round(cl.ctrl_dt / 1e-3)), save_every=5)
+    cfg = cl.rollout_config(5.0, save_every=5)
     res = rollout_batch(p, cl.controller, cl.gains, x0, cfg, sensor=cl.sensor, key=jax.random.key(0))
     m = jax.tree_util.tree_map(np.asarray, res.metrics)
     tr = jax.tree_util.tree_map(np.asarray, res.trajectory)
@@ -82,7 +82,7 @@ def balance(preset: str, loop: str, signs=(1.0, -1.0)) -> tuple[list, object]:
 def swingup(preset: str, loop: str, alpha0: float, config: dict | None = None):
     p = ripjax.preset(preset)
     cl = build(loop, p, config, preset_name=preset)
-    cfg = RolloutConfig(duration=10.0, ctrl_every=int(round(cl.ctrl_dt / 1e-3)), save_every=1)
+    cfg = cl.rollout_config(10.0, save_every=1)
     res = rollout(p, cl.controller, cl.gains, jnp.asarray([0.0, 0.0, alpha0, 0.0]), cfg)
     m = res.metrics
     sw = float(m.swingup_time)

@@ -23,7 +23,6 @@ import numpy as np
 import ripjax
 from ripjax.closed_loop import build
 from ripjax.batch import rollout_batch
-from ripjax.engine import RolloutConfig
 from _results import write_results  # experiments/_results.py
 
 N_ARM, N_PEND = 9, 9
@@ -56,12 +55,11 @@ def plants(p: ripjax.PlantParams):
 def run(preset: str) -> dict:
     p = ripjax.preset(preset)
     batch, x0, ma, mp = plants(p)
-    cfg = RolloutConfig(duration=5.0, ctrl_every=2)
     out = {}
     for label, (name, conf) in LOOPS.items():
         cl = build(name, p, {**conf, "sensor": SENSOR}, preset_name=preset)
         t0 = time.perf_counter()
-        m = rollout_batch(batch, cl.controller, cl.gains, x0, cfg, sensor=cl.sensor, key=jax.random.key(0)).metrics
+        m = rollout_batch(batch, cl.controller, cl.gains, x0, cl.rollout_config(5.0), sensor=cl.sensor, key=jax.random.key(0)).metrics
         m = jax.tree_util.tree_map(np.asarray, m)
         wall = time.perf_counter() - t0
         ok = m.success

@@ -59,7 +59,6 @@ import ripjax  # noqa: E402
 from ripjax.closed_loop import build  # noqa: E402
 from ripjax.controllers.swingup import THESIS_PD  # noqa: E402
 from ripjax.batch import rollout_batch  # noqa: E402
-from ripjax.engine import RolloutConfig  # noqa: E402
 from ripjax.cli.tune import enable_compilation_cache  # noqa: E402
 from tuning.fitness import FitnessConfig, Problem, draw_scenarios  # noqa: E402
 from tuning.ga import GAConfig  # noqa: E402
@@ -93,7 +92,7 @@ def thesis_gains_scores(plant, cfg: FitnessConfig, values: dict, label: str) -> 
     scenarios, the penalty applied here."""
     loop = build("pd+lqr", plant, {"pd": values}, preset_name=PRESET)
     plants, x0s = draw_scenarios(plant, cfg)
-    rc = RolloutConfig(duration=cfg.duration, dt=cfg.dt, ctrl_every=int(round(loop.ctrl_dt / cfg.dt)))
+    rc = loop.rollout_config(cfg.duration, dt=cfg.dt)
     m = rollout_batch(plants, loop.controller, loop.gains, jnp.asarray(x0s), rc).metrics
     iae = np.asarray(m.iae_alpha)
     succ = np.asarray(m.success)

@@ -1,10 +1,7 @@
-"""Batches of rollouts: :func:`rollout_batch`, the ``vmap`` of the one-rollout simulation
-(:func:`ripjax.engine.simulate`) over any leading batch axis present in ``params``, ``x0``,
-``gains`` or ``sensor`` (leaves without the extra axis are shared), and the batching rules
-that :mod:`ripjax.parallel` shares: which leaves are batched (:func:`resolve_batch`), the
-padding to whole SIMD vectors (:data:`ALIGN`, :func:`pad_batch`) and the per-rollout keys
-(:func:`batch_keys`). Jitted once at the top with the controller, the
-:class:`~ripjax.engine.RolloutConfig` and the batch axes as static arguments.
+"""Batches of rollouts: :func:`rollout_batch` ``vmap``s :func:`ripjax.engine.simulate` over
+any leading batch axis of ``params``, ``x0``, ``gains`` or ``sensor`` (other leaves are
+shared), jitted once at the top; and the batching rules it shares with :mod:`ripjax.parallel`
+(:func:`resolve_batch`, :func:`pad_batch` to whole SIMD vectors, :func:`batch_keys`).
 """
 
 from __future__ import annotations
@@ -84,11 +81,6 @@ def _rollout_batch_jit(cfg, controller, params, gains, x0, keys, sensor, disturb
     return jax.vmap(one, in_axes=(p_ax, g_ax, x_ax, 0, s_ax))(params, gains, x0, keys, sensor)
 
 
-def _hashable_axes(axes_tree):
-    leaves, treedef = jax.tree_util.tree_flatten(axes_tree, is_leaf=lambda v: v is None)
-    return treedef, tuple(leaves)
-
-
 def rollout_batch(
     params: PlantParams,
     controller: Controller,
@@ -157,7 +149,8 @@ class AxesKey:
 
     def __init__(self, axes):
         self.axes = axes
-        self._key = tuple(_hashable_axes(a) for a in axes)
+        flat = (jax.tree_util.tree_flatten(a, is_leaf=lambda v: v is None) for a in axes)
+        self._key = tuple((treedef, tuple(leaves)) for leaves, treedef in flat)
 
     def __hash__(self):
         return hash(self._key)

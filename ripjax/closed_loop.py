@@ -54,6 +54,7 @@ from .controllers.swingup import (
     pd_swingup,
     stall_acceleration,
 )
+from .engine import RolloutConfig
 from .params import PlantParams
 from .sensors import Sensor
 
@@ -82,9 +83,22 @@ class ClosedLoop(NamedTuple):
     name: str
     controller: Controller
     gains: Any
-    ctrl_dt: float
+    ctrl_dt: float  # controller sample time [s]
     sensor: Sensor | None
     config: dict  # the resolved configuration
+
+    def rollout_config(self, duration: float, dt: float = 1e-3, **fields) -> RolloutConfig:
+        """The :class:`~ripjax.engine.RolloutConfig` that runs this loop for ``duration`` [s]
+        at plant step ``dt`` [s]: ``ctrl_every = ctrl_dt / dt`` plant steps per controller
+        sample, which must be an integer (the gains were designed at ``ctrl_dt``);
+        ``fields``: the other :class:`~ripjax.engine.RolloutConfig` fields. Raises
+        ``ValueError`` naming ``ctrl_dt`` and ``dt`` otherwise."""
+        dt = float(dt)
+        n = self.ctrl_dt / dt if math.isfinite(dt) and dt > 0 else math.nan
+        if not (math.isfinite(n) and round(n) >= 1 and abs(n - round(n)) <= 1e-9 * n):
+            raise ValueError(f"the controller sample time ctrl_dt = {self.ctrl_dt} s must be an integer multiple "
+                             f"of the plant step dt = {dt} s")  # fmt: skip
+        return RolloutConfig(duration=duration, dt=dt, ctrl_every=int(round(n)), **fields)
 
 
 def parse_name(name: str) -> tuple[str | None, str | None]:
@@ -283,19 +297,17 @@ def _swingup(name: str, model: PlantParams, cfg: dict):
 
 
 def build(name: str, model: PlantParams, config: dict | None = None, *, preset_name: str | None = None,
-          dt: float = 1e-3, source: str = "config") -> ClosedLoop:  # fmt: skip
+          source: str = "config") -> ClosedLoop:  # fmt: skip
     """The controller and gains of the closed loop ``name`` for the nominal ``model``.
 
     ``config`` overrides the defaults (:func:`default_config`) table by table; ``source``
-    names it in error messages (e.g. the TOML file's path).
+    names it in error messages (e.g. the TOML file's path). The loop's
+    :meth:`ClosedLoop.rollout_config` gives the rollout settings that keep its sample time.
     """
     cfg = default_config(model, name, preset_name)
     if config:
         cfg = merge_config(cfg, config, source=source)
     ts = cfg["timing"]["ctrl_dt"]
-    n = ts / dt
-    if abs(n - round(n)) > 1e-9 * n or round(n) < 1:
-        raise ConfigError(f"timing.ctrl_dt must be a positive multiple of the plant step dt = {dt}, got {ts}")
     sw, st = parse_name(name)
     if st is not None:
         c_st, g_st = _stabilizer(st, model, cfg, ts)

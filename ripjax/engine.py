@@ -373,7 +373,6 @@ def simulate(cfg, controller, params, gains, x0, key=None, sensor=None, disturba
 
 
 def default_key(key):
-    """``key``, or ``jax.random.key(0)`` when it is None."""
     return jax.random.key(0) if key is None else key
 
 

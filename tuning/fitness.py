@@ -57,7 +57,7 @@ from jax.sharding import Mesh, PartitionSpec
 
 from ripjax.closed_loop import ClosedLoop
 from ripjax.params import PlantParams
-from ripjax.engine import Metrics, RolloutConfig, simulate
+from ripjax.engine import Metrics, simulate
 
 from .space import SearchSpace, check_space, gains_writer
 
@@ -210,12 +210,8 @@ class Problem:
     def __init__(self, loop: ClosedLoop, space: SearchSpace, plant: PlantParams, cfg: FitnessConfig = FitnessConfig(),
                  *, preset_name: str | None = None, devices=None, shard_min: int = 256):  # fmt: skip
         check_space(space, loop.name, plant, preset_name)
-        n = loop.ctrl_dt / cfg.dt
-        if abs(n - round(n)) > 1e-9 * n or round(n) < 1:
-            raise FitnessError(f"fitness.dt = {cfg.dt} must divide the controller sample time {loop.ctrl_dt}")
         try:
-            self.rollout_cfg = RolloutConfig(duration=cfg.duration, dt=cfg.dt, ctrl_every=int(round(n)),
-                                             success_window=cfg.success_window)  # fmt: skip
+            self.rollout_cfg = loop.rollout_config(cfg.duration, dt=cfg.dt, success_window=cfg.success_window)
         except ValueError as e:
             raise FitnessError(f"fitness: {e}") from None
         self.loop, self.space, self.plant, self.cfg = loop, space, plant, cfg

@@ -1,16 +1,6 @@
 """The ``ripjax`` command line.
 
-::
-
-    ripjax params   --preset NAME
-    ripjax model    [--preset NAME | --params FILE] [--json]
-    ripjax simulate [--preset NAME | --params FILE] --controller open-loop --input SPEC
-                    [--x0 th,thd,al,ald] [--duration S] [--dt S] [--out FILE.npz] [--json]
-    ripjax simulate [--preset NAME | --params FILE] --controller NAME [--config FILE.toml]
-                    [--x0 ...] [--seed N] [--duration S] [--dt S] [--out FILE.npz] [--json]
-    ripjax simulate --print-config NAME [--preset NAME | --params FILE]
-
-Closed-loop NAMEs: lqr, lqg, l1-lqg, energy, pd, ebpd, or SWINGUP+STABILIZER (ebpd+l1-lqg).
+``ripjax SUBCOMMAND --help`` for each: params, model, simulate, viz, sweep, tune.
 
 One module per subcommand (``ripjax/cli/params.py``, ``model.py``, ...), each with
 ``add_parser(subparsers)`` and ``run(args) -> int``, importing only :mod:`ripjax.cli._common`
@@ -46,8 +36,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     def parse_and_run(argv):
         args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
         if args.command is None:
-            parser.print_help()
-            return 0
+            return parser.print_help() or 0  # print_help returns None
         return args.func(args)
 
     return run_reporting_errors(parse_and_run, argv)

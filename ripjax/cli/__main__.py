@@ -1,5 +1,3 @@
-"""``python -m ripjax.cli``."""
-
 from . import main
 
-raise SystemExit(main())
+raise SystemExit(main())  # python -m ripjax.cli

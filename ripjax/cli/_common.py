@@ -60,12 +60,12 @@ def preset_name(args):
     return None if args.params is not None else (args.preset or DEFAULT_PRESET)
 
 
-def closed_loop(args, p, dt=None):
+def closed_loop(args, p):
     """The closed loop ``--controller`` [``--config``] on plant ``p``."""
     from ..closed_loop import build, load_config
 
     config = load_config(args.config) if args.config else None
-    return build(args.controller, p, config, preset_name=preset_name(args), dt=dt, source=args.config or "config")
+    return build(args.controller, p, config, preset_name=preset_name(args), source=args.config or "config")
 
 
 # ------------------------------------------------------------------ numbers
@@ -87,12 +87,16 @@ def floats(text: str, n: int, what: str) -> list[float]:
     return out
 
 
+def _number(what: str, s: str) -> float:
+    try:
+        return float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{what} must be a number, got {s!r}") from None
+
+
 def positive_float(what: str):
     def conv(s: str) -> float:
-        try:
-            v = float(s)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{what} must be a number, got {s!r}") from None
+        v = _number(what, s)
         if not (math.isfinite(v) and v > 0):
             raise argparse.ArgumentTypeError(f"{what} must be a finite number > 0, got {s!r}")
         return v
@@ -104,10 +108,7 @@ def float_in(what: str, lo: float, hi: float, lo_open: bool = False):
     """argparse type: a number in ``[lo, hi]`` (``(lo, hi]`` with ``lo_open``)."""
 
     def conv(s: str) -> float:
-        try:
-            v = float(s)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{what} must be a number, got {s!r}") from None
+        v = _number(what, s)
         ok = math.isfinite(v) and (v > lo if lo_open else v >= lo) and v <= hi
         if not ok:
             raise argparse.ArgumentTypeError(f"{what} must be in {'(' if lo_open else '['}{lo}, {hi}], got {s!r}")
@@ -302,7 +303,7 @@ def _best_rollout(src: Path, result: dict, problem: dict, plant):
     import jax.numpy as jnp
 
     from ..closed_loop import build, load_config
-    from ..engine import RolloutConfig, rollout
+    from ..engine import rollout
 
     config = load_config(src / "closed_loop.toml") if (src / "closed_loop.toml").is_file() else {}
     for name, value in dict(result["best"]).items():
@@ -312,8 +313,8 @@ def _best_rollout(src: Path, result: dict, problem: dict, plant):
     dt = float(fit.get("dt", 1e-3))
     duration = float(fit.get("duration", 5.0))
     x0 = [float(v) for v in fit.get("x0", (0.0, 0.0, 0.05, 0.0))]
-    cl = build(result["controller"], plant, config, preset_name=result.get("preset"), dt=dt, source="closed_loop.toml")
-    cfg = RolloutConfig(duration=duration, dt=dt, ctrl_every=int(round(cl.ctrl_dt / dt)), save_every=1)
+    cl = build(result["controller"], plant, config, preset_name=result.get("preset"), source="closed_loop.toml")
+    cfg = cl.rollout_config(duration, dt=dt, save_every=1)
     res = rollout(plant, cl.controller, cl.gains, jnp.asarray(x0, jnp.float64), cfg, sensor=cl.sensor,
                   key=jax.random.key(0))  # fmt: skip
     return res

@@ -6,16 +6,13 @@
                     [--x0 th,thd,al,ald] [--duration S] [--dt S] [--out FILE.npz] [--json]
     ripjax simulate [--preset NAME | --params FILE] --controller NAME [--config FILE.toml]
                     [--x0 ...] [--seed N] [--duration S] [--dt S] [--out FILE.npz] [--json]
-    ripjax simulate --print-config NAME [--preset NAME | --params FILE]
-
-Closed-loop NAMEs: lqr, lqg, l1-lqg, energy, pd, ebpd, or SWINGUP+STABILIZER (ebpd+l1-lqg).
+    ripjax simulate --print-config NAME [--preset NAME | --params FILE]   # NAME: see --controller
 """
 
 from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 from ._common import (CliError, add_plant_args, add_recording_args, closed_loop, floats, plant, positive_float,
                       preset_name, recording_path)  # fmt: skip
@@ -54,7 +51,7 @@ def run(args) -> int:
         parse_name(args.print_config)
         print(config_to_toml(default_config(p, args.print_config, preset_name(args))), end="")
         return 0
-    sensor, key, ctrl_every = None, None, 1
+    sensor, key, cl = None, None, None
     if args.controller == "open-loop":
         if args.input is None:
             raise CliError("--input SPEC is required with --controller open-loop (e.g. zero, const:1, sine:2@1)")
@@ -66,16 +63,16 @@ def run(args) -> int:
     else:
         if args.input is not None:
             raise CliError("--input is only for --controller open-loop")
-        cl = closed_loop(args, p, dt=args.dt)
+        cl = closed_loop(args, p)
         ctrl, gains, sensor = cl.controller, cl.gains, cl.sensor
-        ctrl_every = int(round(cl.ctrl_dt / args.dt))
         key = jax.random.key(args.seed)
         swing, _ = parse_name(args.controller)
         # a stabilizer alone starts from the thesis's 15.66 degree tilt; a swing-up hanging
         x0_default = [0.0, 0.0, 0.0, 0.0] if swing else [0.0, 0.0, float(np.pi + np.deg2rad(15.66)), 0.0]
     x0 = floats(args.x0, 4, "--x0") if args.x0 else x0_default
     try:
-        cfg = RolloutConfig(duration=args.duration, dt=args.dt, ctrl_every=ctrl_every, save_every=1)
+        kw = dict(duration=args.duration, dt=args.dt, save_every=1)
+        cfg = RolloutConfig(**kw) if cl is None else cl.rollout_config(**kw)
     except ValueError as e:
         raise CliError(str(e)) from None
     res = rollout(p, ctrl, gains, jnp.asarray(x0, jnp.float64), cfg, sensor=sensor, key=key)
@@ -107,29 +104,14 @@ def run(args) -> int:
             print(f"  {k}: {v}")
         if args.out:
             print(f"trajectory written to {args.out}")
-    if args.rerun or args.spawn:  # a Rerun recording of the run
-        record_simulation(args, p, t, x, u, extra, None if args.controller == "open-loop" else cl.config)
-    return 0
-
-
-def record_simulation(args, params, t, x, u, extra: dict, config: dict | None = None) -> Path | None:
-    """Write the recording of one ``simulate`` run when ``--rerun``/``--spawn`` ask for one.
-
-    ``config``: the closed loop's resolved configuration; the energy reference is its
-    swing-up's ``e_ref`` when it has one (else ``E_up``). Returns the path written.
-    """
     path = recording_path(args)
-    if path is None:
-        return None
-    from ..viz.recording import record_trajectory
+    if path is not None:  # a Rerun recording of the run; the energy reference: the swing-up's e_ref, else E_up
+        from ..viz.recording import record_trajectory
 
-    e_ref = None
-    for table in ("energy", "ebpd"):
-        if config and table in config and "e_ref" in config[table]:
-            e_ref = float(config[table]["e_ref"])
-    traj = {"t": t, "x": x, "u": u, "extra": extra}
-    name = f"simulate {args.controller}"
-    record_trajectory(path, traj, params, e_ref=e_ref, name=name, spawn=bool(getattr(args, "spawn", False)))
-    if not getattr(args, "json", False):
-        print(f"recording written to {path} (open it with: rerun {path})")
-    return path
+        config = {} if cl is None else cl.config
+        e_ref = next((float(config[t]["e_ref"]) for t in ("ebpd", "energy") if "e_ref" in config.get(t, {})), None)
+        record_trajectory(path, {"t": t, "x": x, "u": u, "extra": extra}, p, e_ref=e_ref,
+                          name=f"simulate {args.controller}", spawn=args.spawn)  # fmt: skip
+        if not args.json:
+            print(f"recording written to {path} (open it with: rerun {path})")
+    return 0

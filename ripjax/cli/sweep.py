@@ -74,8 +74,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 class _Bar:
     """A one-line progress bar on stderr."""
 
-    def __init__(self, stream=sys.stderr, width: int = 30):
-        self.stream, self.width = stream, width
+    def __init__(self, stream=None, width: int = 30):  # None: sys.stderr when the bar is made
+        self.stream, self.width = sys.stderr if stream is None else stream, width
         self.tty = hasattr(stream, "isatty") and stream.isatty()
         self.last = -1.0
 
@@ -139,7 +139,7 @@ def run(args) -> int:
     from ..sweep import run_sweep
 
     model = plant(args)
-    cl = closed_loop(args, model, dt=args.dt)
+    cl = closed_loop(args, model)
     try:
         res = run_sweep(
             cl, model, dist, n=args.n, chunk=args.chunk, seed=args.seed, duration=args.duration, dt=args.dt,
@@ -161,8 +161,14 @@ def run(args) -> int:
         if want_npz:
             res.setdefault("files", {})["trajectories"] = [f"{r}.npz" for r in reps]
             Path(args.out, "summary.json").write_text(json.dumps(res, indent=1))
-        if rec_path is not None:
-            record_sweep_output(args, res, {r: rep["trajectory"] for r, rep in reps.items()}, model)
+        if rec_path is not None:  # the best, median and worst samples, labelled with their rows
+            from ..viz.recording import record_sweep
+
+            if not reps:
+                raise CliError("--rerun: no sample completed, so there is no best, median or worst rollout to record")
+            picks = res.get("best_median_worst") or {}
+            samples = {role: sweep_sample(rep["trajectory"], picks.get(role)) for role, rep in reps.items()}
+            record_sweep(samples, rec_path, params=model, name=f"sweep {res['setup']['controller']}", spawn=args.spawn)
             res["recording"] = str(rec_path)
     if args.json:
         print(json.dumps(res))
@@ -204,21 +210,3 @@ def _print_summary(res: dict, out) -> None:
     if "recording" in res:
         rec = res["recording"]
         print(f"recording of the best, median and worst samples written to {rec} (open it with: rerun {rec})")
-
-
-def record_sweep_output(args, summary: dict, trajectories: dict, plant) -> Path | None:
-    """After ``ripjax sweep``: the recording ``--rerun``/``--spawn`` ask for, of the
-    re-simulated best, median and worst samples (``trajectories``: ``{role: trajectory}``),
-    labelled from ``summary["best_median_worst"]``. Returns the path written."""
-    path = recording_path(args)
-    if path is None:
-        return None
-    from ..viz.recording import record_sweep
-
-    if not trajectories:
-        raise CliError("--rerun: no sample completed, so there is no best, median or worst rollout to record")
-    picks = summary.get("best_median_worst") or {}
-    samples = {role: sweep_sample(tr, picks.get(role)) for role, tr in trajectories.items()}
-    record_sweep(samples, path, params=plant, name=f"sweep {summary['setup']['controller']}",
-                 spawn=bool(getattr(args, "spawn", False)))  # fmt: skip
-    return path

@@ -162,7 +162,7 @@ def _resolve(args):
     """(problem, method, ga_cfg, grad_cfg, seed, chunk, out_dir, resume) from ``args``."""
     from tuning.fitness import FitnessConfig, FitnessError, Problem
     from tuning.ga import GAConfig, GAError
-    from tuning.grad import GradConfig, GradError
+    from tuning.grad import GradConfig, GradError, Surrogate
     from tuning.space import SpaceError, load_space, space_from_dict, space_preset
 
     from ..closed_loop import build, load_config
@@ -173,7 +173,7 @@ def _resolve(args):
             given = [o for o in _RUN_OPTIONS if getattr(args, o) is not None]
             if given:
                 raise CliError(f"--resume DIR continues the run stored in DIR with its own settings; drop "
-                             f"--{given[0].replace('_', '-')}")  # fmt: skip
+                               f"--{given[0].replace('_', '-')}")  # fmt: skip
             run_file = Path(args.resume) / "run.json"
             try:
                 run = json.loads(run_file.read_text())
@@ -193,8 +193,6 @@ def _resolve(args):
             ga_cfg = GAConfig(**run["ga"]) if run["ga"] else GAConfig()
             grad_cfg = GradConfig()
             if run["grad"]:
-                from tuning.grad import Surrogate
-
                 g = dict(run["grad"])
                 grad_cfg = GradConfig(**{**g, "surrogate": Surrogate(**g["surrogate"])})
             return problem, method, ga_cfg, grad_cfg, run["seed"], run["chunk"], Path(args.resume), True
@@ -211,17 +209,9 @@ def _resolve(args):
             space = load_space(args.space)
         else:
             space = space_preset(args.space_preset or "thesis", controller)
-        kw = {}
-        if args.robust is not None:
-            kw["robust"] = args.robust
-        if args.reduce is not None:
-            kw["reduce"] = args.reduce
-        if args.cvar_beta is not None:
-            kw["cvar_beta"] = args.cvar_beta
-        if args.precision is not None:
-            kw["dtype"] = args.precision
-        if args.duration is not None:
-            kw["duration"] = args.duration
+        given = {"robust": args.robust, "reduce": args.reduce, "cvar_beta": args.cvar_beta, "dtype": args.precision,
+                 "duration": args.duration}  # fmt: skip
+        kw = {k: v for k, v in given.items() if v is not None}
         if args.x0 is not None:
             kw["x0"] = tuple(floats(args.x0, 4, "--x0"))
         fcfg = FitnessConfig(**kw)
@@ -281,9 +271,12 @@ def run(args) -> int:
     wall = process_age()
     res["timing"]["command_wall_s"] = wall
     (out / "result.json").write_text(json.dumps(res, indent=2))
-    if getattr(args, "rerun", None) or getattr(args, "spawn", False):  # recording of the run
+    path = recording_path(args)
+    if path is not None:  # a recording of the output folder, as ``ripjax viz OUT`` makes it
+        ns = argparse.Namespace(source=str(out), out=str(path), e_ref=None, spawn=args.spawn, preset=args.preset,
+                                params=args.params)  # fmt: skip
         with contextlib.redirect_stdout(sys.stderr) if args.json else contextlib.nullcontext():
-            record_tune_output(out, args)
+            record_source(ns)
     if args.json:
         print(json.dumps(res))
         return 0
@@ -303,16 +296,3 @@ def run(args) -> int:
           f"whole command {wall:.2f} s")  # fmt: skip
     print(f"results in {out}/result.json")
     return 0
-
-
-def record_tune_output(out_dir, args) -> Path | None:
-    """After ``ripjax tune``: the recording ``--rerun``/``--spawn`` ask for, of the output
-    folder ``out_dir`` (as ``ripjax viz out_dir`` makes it: fitness per generation and the
-    best candidate's rollout). ``args`` carries ``rerun``, ``spawn``, ``preset``, ``params``."""
-    path = recording_path(args)
-    if path is None:
-        return None
-    ns = argparse.Namespace(source=str(out_dir), out=str(path), e_ref=None, spawn=bool(getattr(args, "spawn", False)),
-                            preset=getattr(args, "preset", None), params=getattr(args, "params", None))  # fmt: skip
-    record_source(ns)
-    return path

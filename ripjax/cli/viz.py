@@ -38,7 +38,8 @@ recording is written.
 
 from __future__ import annotations
 
-from ._common import add_plant_args, record_source
+from ._common import add_plant_args
+from ._common import record_source as run  # the recording of FILE.npz or DIR
 
 
 def add_parser(subparsers):
@@ -50,7 +51,3 @@ def add_parser(subparsers):
     p.add_argument("--spawn", action="store_true", help="open the Rerun viewer on the recording afterwards")
     p.set_defaults(func=run)
     return p
-
-
-def run(args) -> int:
-    return record_source(args)

@@ -54,7 +54,7 @@ from ..closed_loop import ClosedLoop, parse_name
 from ..distributions import Choice, DistSpec, ResolvedSpec, Uniform
 from ..parallel import device_mesh
 from ..params import PlantParams
-from ..engine import Metrics, RolloutConfig, simulate
+from ..engine import Metrics, simulate
 from ..sensors import Sensor
 from .summary import OnlineSummary, jsonable
 from .writer import SampleWriter, have_pyarrow
@@ -225,8 +225,7 @@ def _rows(out, spec: ResolvedSpec, first: int, valid: int) -> dict[str, np.ndarr
 def _setup(closed_loop: ClosedLoop, model: PlantParams, dist: DistSpec | None, duration, dt, jdtype, save_every=None):
     """What a sweep's samples share: ``(spec, cfg, with_sensor, base_sensor, gains)``."""
     spec = (dist or DistSpec(())).merged(default_x0(closed_loop.name)).resolve(model)
-    ctrl_every = int(round(closed_loop.ctrl_dt / dt))
-    cfg = RolloutConfig(duration=duration, dt=dt, ctrl_every=ctrl_every, save_every=save_every)
+    cfg = closed_loop.rollout_config(duration, dt=dt, save_every=save_every)
     with_sensor = closed_loop.sensor is not None or spec.has_sensor
     if closed_loop.sensor is not None:
         ns = np.broadcast_to(np.asarray(closed_loop.sensor.noise_std, np.float64), (2,))
