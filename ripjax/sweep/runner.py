@@ -3,7 +3,7 @@ r"""The sweep runner: sample, simulate and reduce in chunks, sharded over device
 Pipeline. The ``n`` samples are cut into chunks of ``L`` consecutive global indices. One
 chunk is **one jitted call** that, for every index ``i`` in it, draws the sample
 (:meth:`ripjax.distributions.ResolvedSpec.sample` with ``fold_in(key(seed), i)``), builds
-and checks the plant, simulates the closed loop (:func:`ripjax.rollout.simulate`) and
+and checks the plant, simulates the closed loop (:func:`ripjax.engine.simulate`) and
 returns the sampled values and metrics. Nothing in a chunk depends on the chunk's size or
 position, so neither does any sample.
 
@@ -54,7 +54,7 @@ from ..closed_loop import ClosedLoop, parse_name
 from ..distributions import Choice, DistSpec, ResolvedSpec, Uniform
 from ..parallel import device_mesh
 from ..params import PlantParams
-from ..rollout import Metrics, RolloutConfig, simulate
+from ..engine import Metrics, simulate
 from ..sensors import Sensor
 from .summary import OnlineSummary, jsonable
 from .writer import SampleWriter, have_pyarrow
@@ -104,7 +104,7 @@ def _cast_floats(tree, dtype):
 def _sample_setup(spec: ResolvedSpec, dtype, with_sensor: bool):
     """``setup(idx, base_sensor, key) -> (vals, ok, code, simulate_args)``: the sample with
     global index ``idx``, drawn from ``fold_in(key, idx)``, and the arguments after
-    ``(cfg, controller)`` that :func:`ripjax.rollout.simulate` gets for it (``gains`` is
+    ``(cfg, controller)`` that :func:`ripjax.engine.simulate` gets for it (``gains`` is
     left out: ``simulate_args`` is ``(plant, x0, key, sensor, disturbance)``)."""
     base = spec.base_params()
 
@@ -146,7 +146,7 @@ def _sample_setup(spec: ResolvedSpec, dtype, with_sensor: bool):
 def _one_sample(cfg, controller, spec: ResolvedSpec, dtype, with_sensor: bool):
     """``one(idx, gains, base_sensor, key) -> outputs`` of the sample with global index ``idx``
     (with ``cfg.save_every`` set, also its simulated ``plant`` and its ``result``, the
-    whole :class:`~ripjax.rollout.RolloutResult`)."""
+    whole :class:`~ripjax.engine.RolloutResult`)."""
     setup = _sample_setup(spec, dtype, with_sensor)
 
     def one(idx, gains, bsens, key):
@@ -225,8 +225,7 @@ def _rows(out, spec: ResolvedSpec, first: int, valid: int) -> dict[str, np.ndarr
 def _setup(closed_loop: ClosedLoop, model: PlantParams, dist: DistSpec | None, duration, dt, jdtype, save_every=None):
     """What a sweep's samples share: ``(spec, cfg, with_sensor, base_sensor, gains)``."""
     spec = (dist or DistSpec(())).merged(default_x0(closed_loop.name)).resolve(model)
-    ctrl_every = int(round(closed_loop.ctrl_dt / dt))
-    cfg = RolloutConfig(duration=duration, dt=dt, ctrl_every=ctrl_every, save_every=save_every)
+    cfg = closed_loop.rollout_config(duration, dt=dt, save_every=save_every)
     with_sensor = closed_loop.sensor is not None or spec.has_sensor
     if closed_loop.sensor is not None:
         ns = np.broadcast_to(np.asarray(closed_loop.sensor.noise_std, np.float64), (2,))
