@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .controllers.base import Controller
-from .engine import RolloutConfig, RolloutResult, default_key, simulate
+from .engine import RolloutConfig, RolloutResult, check_delay, default_key, simulate
 from .params import PlantParams
 from .sensors import Sensor
 
@@ -108,6 +108,7 @@ def rollout_batch(
     Floating gains and sensor leaves run in the dtype of ``x0``, as in :func:`~ripjax.engine.rollout`.
     """
     x0 = jnp.asarray(x0)
+    check_delay(params, cfg)
     axes, b = resolve_batch(params, gains, x0, sensor, gains_base, "rollout_batch")
     bp = -(-b // ALIGN) * ALIGN  # padded with copies of the last rollout, dropped below
     params, gains, x0, keys, sensor = pad_batch(axes, b, bp, params, gains, x0, batch_keys(key, b), sensor)

@@ -6,6 +6,10 @@ held over the sample (zero-order hold). A rollout of ``duration`` seconds has
 ``n_steps = round(duration / dt)`` plant steps; ``n_steps`` must be a multiple of
 ``ctrl_every``.
 
+Input delay. A plant with ``delay > 0`` (:class:`~ripjax.params.PlantParams`) receives
+each new command ``delay`` seconds after its sample instant, the previous command acting
+until then (:func:`~ripjax.integrate.delayed_input`); ``0 <= delay <= ctrl_every * dt``.
+
 Metrics are accumulated in the scan carry, so memory does not grow with the horizon
 (see :class:`Metrics`). A trajectory is kept only when asked for (``save_every``
 controller samples apart).
@@ -33,7 +37,7 @@ import numpy as np
 
 from .controllers.base import Controller, Observation
 from .dynamics import INPUTS
-from .integrate import rk4_step, state_from_tuple, state_to_tuple
+from .integrate import delayed_input, rk4_step, state_from_tuple, state_to_tuple
 from .params import PlantParams
 from .sensors import Sensor, measure
 
@@ -308,9 +312,10 @@ def _simulate(
         since = jnp.where(engaged, jnp.minimum(c.engaged_since, t), jnp.inf)
         held = engaged & (t + cfg.ctrl_dt - since >= cfg.engage_hold - 0.5 * cfg.dt)
         t_sw = jnp.where(jnp.isinf(c.t_swingup) & held, since, c.t_swingup)
+        u_old = c.u_prev
         c = c._replace(cstate=cstate, u_prev=u_app, engaged_since=since, t_swingup=t_sw, mode=mode)
-        for j in range(cfg.ctrl_every):
-            c = plant_step(c, u_app, i_tick * cfg.ctrl_every + j)
+        for j in range(cfg.ctrl_every):  # the plant's input delay: the old command first
+            c = plant_step(c, delayed_input(u_old, u_app, j, dt, params.delay), i_tick * cfg.ctrl_every + j)
         return c, (t, x, u_app, rec)
 
     if cfg.save_every is None:
@@ -362,6 +367,19 @@ def _simulate(
     return RolloutResult(metrics=metrics, x_final=state_from_tuple(carry.xs), trajectory=traj)
 
 
+def check_delay(params: PlantParams, cfg: RolloutConfig) -> None:
+    """Refuse a plant input delay longer than the controller sample (the rollout holds one
+    previous command, not a queue of them). Skipped for traced parameters."""
+    try:
+        d = np.asarray(params.delay, dtype=np.float64)
+    except (TypeError, jax.errors.TracerArrayConversionError):
+        return
+    if d.size and float(d.max()) > cfg.ctrl_dt * (1 + 1e-9):
+        raise ValueError(
+            f"plant field 'delay' must be <= the controller sample ctrl_dt = {cfg.ctrl_dt:g} s, got {float(d.max()):g} s"
+        )
+
+
 def simulate(cfg, controller, params, gains, x0, key=None, sensor=None, disturbance=None) -> RolloutResult:
     """The un-jitted rollout of one plant, for composing inside other traced code.
 
@@ -402,4 +420,5 @@ def rollout(
     x0 = jnp.asarray(x0)
     if x0.shape != (4,):
         raise ValueError(f"x0 must have shape (4,) = (theta, theta_dot, alpha, alpha_dot), got {x0.shape}")
+    check_delay(params, cfg)
     return _rollout_jit(cfg, controller, params, gains, x0, default_key(key), sensor, disturbance)

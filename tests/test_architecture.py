@@ -22,14 +22,14 @@ PACKAGES = ("ripjax", "tuning")
 # docs/architecture.md, lowest layer first. An entry is a module or package (with its
 # submodules); ``ripjax`` is the package face alone. Modules not listed are not checked.
 LAYERS = [
-    ("ripjax.params", "ripjax.fastmath", "ripjax.sensors", "ripjax.viz"),
+    ("ripjax.params", "ripjax.fastmath", "ripjax.sensors", "ripjax.viz", "ripjax.data"),
     ("ripjax.dynamics", "ripjax.reference", "ripjax.distributions"),
     ("ripjax.integrate", "ripjax.linear"),
     ("ripjax.controllers",),
     ("ripjax.engine",),
     ("ripjax.batch", "ripjax.closed_loop"),
     ("ripjax.parallel", "ripjax"),
-    ("ripjax.sweep", "tuning"),
+    ("ripjax.sweep", "tuning", "ripjax.identify"),
     ("ripjax.cli",),
 ]
 # Known violations, each to be fixed where its module is owned; the test fails when one is

@@ -16,7 +16,7 @@ import ripjax
 from ripjax.controllers.base import Controller
 from ripjax.data import shared_realdata_dir
 from ripjax.identify import FitConfig, IdentifyError, fit_space
-from ripjax.identify.fit import fit, loewner_max
+from ripjax.identify.lm import fit, loewner_max
 from ripjax.identify.segments import make_segments, predict_segment
 from ripjax.identify.synthetic import excitation, recovery_trial, synthetic_log
 from ripjax.integrate import delayed_input
@@ -36,19 +36,27 @@ def _sequence_controller():
     return Controller(init=init, step=step, name="sequence")
 
 
-def test_segment_replay_is_the_rollout(qube2):
+@pytest.mark.parametrize("delay", [0.0, 0.7e-3, 2e-3])
+def test_segment_replay_is_the_rollout(qube2, delay):
     """The identifier's replay of a voltage sequence equals ripjax.rollout of the same
-    voltages (same RK4, same zero-order hold): the model fitted is the model simulated."""
-    p = qube2._replace(c_a=1e-3, c_p=2e-5, V_off=0.1)
+    voltages (same RK4, same zero-order hold, same input delay): the model fitted is the
+    model simulated."""
+    p = qube2._replace(c_a=1e-3, c_p=2e-5, V_off=0.1, delay=delay)
     ts, n_sub, n = 2e-3, 2, 200
     v = excitation(np.random.default_rng(0), n, ts)
     x0 = jnp.array([0.1, -0.5, 0.4, 2.0])
     cfg = ripjax.RolloutConfig(duration=n * ts, dt=ts / n_sub, ctrl_every=n_sub, save_every=1)
     res = ripjax.rollout(p, _sequence_controller(), {"v": jnp.asarray(v)}, x0, cfg)
-    seg_v = jnp.asarray(np.concatenate([v[:1], v]))  # V[-1], V[0..n-1]
+    seg_v = jnp.asarray(np.concatenate([[0.0], v]))  # V[-1] (the rollout starts from u = 0), V[0..n-1]
     y = predict_segment(p, x0, seg_v, ts, n_sub)
     ref = np.concatenate([np.asarray(res.trajectory.x)[:, [0, 2]], np.asarray(res.x_final)[None, [0, 2]]])
     np.testing.assert_allclose(np.asarray(y), ref, rtol=0, atol=1e-12)
+
+
+def test_a_delay_longer_than_the_sample_is_refused(qube2):
+    cfg = ripjax.RolloutConfig(duration=0.01, dt=1e-3, ctrl_every=2)
+    with pytest.raises(ValueError, match=r"'delay' must be <= the controller sample ctrl_dt = 0.002 s"):
+        ripjax.rollout(qube2._replace(delay=3e-3), _sequence_controller(), {"v": jnp.zeros(5)}, jnp.zeros(4), cfg)
 
 
 def test_delayed_input_whole_steps_and_fractions():
@@ -150,3 +158,62 @@ def _flat(v):
     if isinstance(v, dict):
         return [x for k in sorted(v) for x in _flat(v[k])]
     return [float(v)]
+
+
+# ------------------------------------------------------------------ the command line
+def _write_csv(path, log):
+    np.savetxt(path, np.stack([log.t, log.theta, log.alpha, log.voltage], 1), delimiter=",",
+               header="t,theta,alpha,voltage", comments="")
+
+
+@pytest.fixture(scope="module")
+def synthetic_csvs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("logs")
+    truth = ripjax.preset("qube2-courseware")._replace(b_p=2e-5, c_a=1e-3)
+    paths = []
+    for i in range(2):
+        lg, _ = synthetic_log(truth, 40 + i, duration=1.5)
+        paths.append(d / f"run{i}.csv")
+        _write_csv(paths[-1], lg)
+    return paths, truth
+
+
+def test_cli_identify_writes_what_it_reports(synthetic_csvs, tmp_path, capsys):
+    from ripjax.cli import main
+    from ripjax.distributions import load_dist
+
+    paths, truth = synthetic_csvs
+    out = tmp_path / "id"
+    rc = main(["identify", "--data", *map(str, paths), "--preset", "qube2-courseware", "--fit", "b_p,c_a,k_t",
+               "--out", str(out), "--rerun", str(tmp_path / "id.rrd")])
+    assert rc == 0
+    text = capsys.readouterr().out
+    rep = json.loads((out / "report.json").read_text())
+    p = ripjax.load_params(out / "params.json")  # what every command takes with --params
+    for f in ("b_p", "c_a", "k_t"):
+        assert getattr(p, f) == rep["fit"]["values"][f]
+        lo, hi = rep["fit"]["ci95"][f]
+        assert lo <= getattr(truth, f) <= hi, f
+        assert f"{f}" in text
+    assert rep["data"]["heldout"] == ["run1.csv"] and rep["data"]["train"] == ["run0.csv"]
+    spec = load_dist(out / "posterior.toml").resolve(p)
+    assert set(spec.sampled) == {"plant.b_p", "plant.c_a", "plant.k_t"}
+    assert (out / "heldout.png").stat().st_size > 0 and (tmp_path / "id.rrd").stat().st_size > 0
+    # a second run into the same folder is refused, unless asked
+    assert main(["identify", "--data", *map(str, paths), "--fit", "b_p", "--out", str(out)]) == 2
+    assert "holds the results of an earlier identify" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--data", "nope.csv"], "nope.csv"),
+    (["--data", "{csv}", "--fit", "mass"], "'mass' is not a fittable plant field"),
+    (["--data", "{csv}", "--bounds", "b_p=1"], "FIELD=LOW:HIGH"),
+    (["--data", "{csv}", "--holdout", "3"], "--holdout must be in [0, 0]"),
+])
+def test_cli_identify_refusals_are_one_line(synthetic_csvs, tmp_path, capsys, args, words):
+    from ripjax.cli import main
+
+    args = [a.replace("{csv}", str(synthetic_csvs[0][0])) for a in args]
+    assert main(["identify", *args, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert words in err and len(err.splitlines()) == 1, err

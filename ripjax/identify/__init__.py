@@ -3,7 +3,7 @@ r"""``ripjax.identify``: fit the plant to a real rig's logs, and say how well it
 The method (``docs/identification.md``): logs are cut into short segments, each with its
 own unknown initial state, and the chosen plant fields are fitted to all segments at once
 by a robust (Huber) Levenberg-Marquardt with the initial states eliminated block by block
-(:mod:`.fit`); the uncertainty is the larger of a model-based and a segment-clustered
+(:mod:`.lm`); the uncertainty is the larger of a model-based and a segment-clustered
 sandwich covariance. A model is then judged on logs it was not fitted to: k-step
 prediction errors (:mod:`.validate`) and, where the controller of a log is known, a
 closed-loop replay (:mod:`.replay`).
@@ -21,7 +21,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from ..params import PlantParams
-from .fit import FitConfig, FitResult, fit
+from .lm import FitConfig, FitResult, fit
 from .segments import make_segments, sample_time
 from .space import DEFAULT_FIT, FitSpace, IdentifyError, fit_space
 from .validate import HORIZONS, prediction_errors, summarize_errors

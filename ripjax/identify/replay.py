@@ -112,14 +112,14 @@ def closed_loop_replay(params: PlantParams, log, *, start: float = 4.0, fall: fl
     """Run the logged controller on ``params`` from the state estimated at ``start`` [s].
 
     The initial state comes from a fit of the model to the 50 ms of angles from ``start``
-    on (:func:`ripjax.identify.fit.fit_states`); the controller's filter state from the
+    on (:func:`ripjax.identify.lm.fit_states`); the controller's filter state from the
     logged angles before ``start``. Returns the time the simulated loop stays within
     ``fall`` of upright (``t_up`` [s] from ``start``; the whole remaining log if it never
     falls), the log's remaining duration, and the simulated and logged trajectories.
     """
     import ripjax
     from ..sensors import Sensor
-    from .fit import fit_states
+    from .lm import fit_states
     from .segments import make_segments
 
     ts = float(np.median(np.diff(log.t)))

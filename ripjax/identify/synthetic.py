@@ -93,7 +93,7 @@ def recovery_trial(seed: int, base: PlantParams, *, n_logs: int = 2, duration: f
     (each field's, and the joint chi-square region)."""
     from scipy.stats import chi2
 
-    from .fit import FitConfig, fit
+    from .lm import FitConfig, fit
     from .segments import make_segments
     from .space import fit_space
 

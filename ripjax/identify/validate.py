@@ -18,7 +18,7 @@ from typing import Sequence
 import numpy as np
 
 from ..params import PlantParams
-from .fit import default_n_sub, predict_segments
+from .lm import default_n_sub, predict_segments
 from .segments import Segments, make_segments
 
 __all__ = ["HORIZONS", "causal_states", "prediction_errors", "summarize_errors"]

@@ -553,23 +553,23 @@ def _component_array(col) -> np.ndarray:
         return np.asarray(vals, dtype=object)
 
 
-def record_identification(path: str | Path, log, params, predictions: Mapping[str, tuple], *,
+def record_identification(path: str | Path, log, params, predictions: Mapping[str, tuple], *, rates=None,
                           name: str | None = None, spawn: bool = False) -> Path:
     """A recording of ``ripjax identify``: a held-out log and the models' predictions of it.
 
-    ``log``: a :class:`ripjax.data.Log`; ``params``: the fitted plant (geometry of the 3-D
-    view, which replays the measured angles); ``predictions``: label -> ``(t_windows (W, K),
+    ``log``: a :class:`ripjax.data.Log`; ``rates``: ``(theta_dot, alpha_dot)`` estimated
+    from it (:func:`ripjax.data.estimate_velocity`; zeros if None); ``params``: the fitted
+    plant (geometry of the 3-D view, which replays the measured angles); ``predictions``: label -> ``(t_windows (W, K),
     y_windows (W, K, 2))``. Series: the measured log as a rollout (``plots/angles/theta``,
     ``alpha``, rates from :func:`ripjax.data.estimate_velocity`, the logged voltage under
     ``plots/input/u``) and ``plots/angles/{theta,alpha}_predicted/LABEL`` (each prediction
     window's samples, windows back to back).
     """
-    from ..data import estimate_velocity
-
     path = Path(path)
     rec = new_recording(path, name or f"identify {path.stem}")
     t = np.asarray(log.t, np.float64) - float(log.t[0])
-    x = np.stack([log.theta, estimate_velocity(log.t, log.theta), log.alpha, estimate_velocity(log.t, log.alpha)], 1)
+    rd = (np.zeros_like(t), np.zeros_like(t)) if rates is None else rates
+    x = np.stack([log.theta, rd[0], log.alpha, rd[1]], 1)
     log_rollout(rec, {"t": t, "x": x, "u": np.asarray(log.voltage)}, params)
     for i, ch in enumerate(("theta", "alpha")):
         for label, (tw, yw) in predictions.items():
