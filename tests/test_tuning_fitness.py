@@ -127,3 +127,33 @@ def test_bad_fitness_settings(kw, words):
 def test_horizon_must_fit_the_controller_sample(plant, loop):
     with pytest.raises(FitnessError, match="duration"):
         Problem(loop, space_preset("thesis"), plant, FitnessConfig(duration=0.0105), preset_name="rotpen")
+
+
+def test_scenario_draw_is_unchanged_by_the_rig_effect_fields(plant):
+    """The robust scenarios drawn before the plant got its optional fields (Coulomb, offset,
+    delay) are drawn the same now: the old 17 fields, then x0, in the old order."""
+    from ripjax.params import OPTIONAL
+
+    cfg = FitnessConfig(robust=8, param_spread=0.2, perturb_fields=("m_p", "b_p"), scenario_seed=3)
+    plants, x0s = draw_scenarios(plant, cfg)
+    rng = np.random.default_rng(np.random.SeedSequence([3, 0x5CE7]))
+    old = [f for f in plant._fields if f not in OPTIONAL]
+    assert len(old) == 17
+    u = {f: rng.uniform(-0.2, 0.2, 8) for f in old}
+    x0_expected = np.asarray(cfg.x0) + rng.uniform(-1.0, 1.0, (8, 4)) * np.asarray(cfg.x0_spread)
+    np.testing.assert_array_equal(x0s, x0_expected)
+    np.testing.assert_array_equal(plants.m_p, plant.m_p * (1 + u["m_p"]))
+
+
+def test_scenarios_from_a_posterior_distribution(plant):
+    from ripjax.distributions import mvnormal_toml
+
+    text = mvnormal_toml(["b_p", "c_a"], [True, False], [np.log(2e-4), 1e-3], [[0.04, 0.0], [0.0, 1e-8]])
+    cfg = FitnessConfig(robust=256, scenario_dist=text, scenario_seed=1)
+    plants, _ = draw_scenarios(plant, cfg)
+    assert plants.b_p.shape == (256,)
+    assert abs(np.mean(np.log(plants.b_p)) - np.log(2e-4)) < 4 * 0.2 / 16
+    assert abs(np.std(plants.c_a) - 1e-4) < 2e-5 and np.all(plants.c_a >= 0)  # negative draws rejected
+    np.testing.assert_array_equal(plants.m_p, np.full(256, plant.m_p))
+    with pytest.raises(FitnessError, match="unknown table"):
+        FitnessConfig(robust=4, scenario_dist="[plants]\nm_p = 1\n")

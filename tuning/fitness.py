@@ -56,7 +56,7 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
 from ripjax.closed_loop import ClosedLoop
-from ripjax.params import PlantParams
+from ripjax.params import OPTIONAL, PlantParams
 from ripjax.engine import Metrics, simulate
 
 from .space import SearchSpace, check_space, gains_writer
@@ -86,7 +86,11 @@ class FitnessConfig:
     perturb_fields: the :class:`~ripjax.params.PlantParams` fields perturbed; x0_spread:
     half-widths of the initial-state perturbations; dtype: ``"float64"`` or ``"float32"``
     for the search (reports are rescored in float64); scenario_seed: seed of the scenario
-    draw; success_window [s]: see :class:`ripjax.engine.RolloutConfig`.
+    draw; success_window [s]: see :class:`ripjax.engine.RolloutConfig`; scenario_dist: the
+    text of a distribution file (``ripjax sweep --dist`` format, e.g. the
+    ``posterior.toml`` of ``ripjax identify``): with ``robust > 1`` the M plants are drawn
+    from its ``[plant]``/``[mvnormal]`` entries instead of the ``param_spread`` box (its
+    other tables are not used), rejected draws skipped.
     """
 
     duration: float = 5.0
@@ -104,6 +108,7 @@ class FitnessConfig:
     dtype: str = "float64"
     scenario_seed: int = 0
     success_window: float = 1.0
+    scenario_dist: str | None = None
 
     def __post_init__(self):
         def bad(field, rule, value):
@@ -142,6 +147,8 @@ class FitnessConfig:
                 sorted(unknown)[0])  # fmt: skip
         if self.dtype not in ("float64", "float32"):
             bad("dtype", "must be 'float64' or 'float32'", self.dtype)
+        if self.scenario_dist is not None:
+            _dist_spec(self.scenario_dist)  # refuse a bad file now, naming the entry
 
     @property
     def p_fail(self) -> float:
@@ -171,6 +178,49 @@ def _cast_floats(tree, dtype):
     return jax.tree_util.tree_map(c, tree)
 
 
+def _dist_spec(text: str):
+    import tomllib
+
+    from ripjax.distributions import DistributionError, parse_dist
+
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise FitnessError(f"fitness.scenario_dist: not valid TOML: {e}") from None
+    try:
+        return parse_dist(data, source="fitness.scenario_dist")
+    except DistributionError as e:
+        raise FitnessError(str(e)) from None
+
+
+def _dist_plants(plant: PlantParams, cfg: FitnessConfig) -> dict:
+    """M accepted plants of ``cfg.scenario_dist``: samples ``0, 1, ...`` of the seed
+    ``scenario_seed`` (the sweep's draw), skipping rejected ones."""
+    spec = _dist_spec(cfg.scenario_dist).resolve(plant)
+    spec = type(spec)(entries=tuple((n, d) for n, d in spec.entries if n.startswith("plant.")),
+                      base=spec.base, source=spec.source)
+    m, key = cfg.robust, jax.random.key(int(cfg.scenario_seed))
+    zero = np.zeros(4)
+
+    def one(i):
+        vals = spec.sample(jax.random.fold_in(key, i), i)
+        p = spec.plant(vals)
+        return p, spec.check(p, zero, vals)[0]
+
+    draw = jax.jit(jax.vmap(one))
+    n = 4 * m
+    while True:
+        plants, ok = draw(np.arange(n))
+        idx = np.flatnonzero(np.asarray(ok))
+        if idx.size >= m or n >= 64 * m:
+            break
+        n *= 4
+    if idx.size < m:
+        raise FitnessError(f"fitness.scenario_dist: only {idx.size} of {n} draws are valid plants (need {m})")
+    idx = idx[:m]
+    return {k: np.asarray(getattr(plants, k), np.float64)[idx] for k in PlantParams._fields}
+
+
 def draw_scenarios(plant: PlantParams, cfg: FitnessConfig):
     """The M scenarios: ``(plants, x0s)`` with a leading axis M (NumPy float64).
 
@@ -185,10 +235,17 @@ def draw_scenarios(plant: PlantParams, cfg: FitnessConfig):
     rng = np.random.default_rng(np.random.SeedSequence([int(cfg.scenario_seed), 0x5CE7]))
     s = cfg.param_spread
     fields = {}
-    for k, v in base.items():  # draw every field, in field order, so that the draw is stable
-        u = rng.uniform(-s, s, m)
-        fields[k] = v * (1.0 + u) if k in cfg.perturb_fields else np.full(m, v)
+
+    def draw(names):
+        for k in names:  # draw every field, in field order, so that the draw is stable
+            u = rng.uniform(-s, s, m)
+            fields[k] = base[k] * (1.0 + u) if k in cfg.perturb_fields else np.full(m, base[k])
+
+    draw([k for k in base if k not in OPTIONAL])
     x0s = x0 + rng.uniform(-1.0, 1.0, (m, 4)) * np.asarray(cfg.x0_spread)
+    draw([k for k in base if k in OPTIONAL])  # fields added later draw after x0: old draws stay
+    if cfg.scenario_dist is not None:
+        fields = _dist_plants(plant, cfg)
     return PlantParams(**fields), x0s
 
 

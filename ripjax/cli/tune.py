@@ -71,7 +71,7 @@ def enable_compilation_cache(path: Path | None = None) -> Path:
 
 # options that define a run; --resume takes them from the run directory instead
 _RUN_OPTIONS = ("preset", "params", "controller", "config", "space", "space_preset", "method", "pop", "gens",
-                "robust", "reduce", "cvar_beta", "seed", "precision", "duration", "x0", "chunk", "elite",
+                "robust", "dist", "reduce", "cvar_beta", "seed", "precision", "duration", "x0", "chunk", "elite",
                 "crossover_fraction", "selection", "crossover", "mutation_scale", "lr", "out")  # fmt: skip
 
 
@@ -100,6 +100,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="GA population (default 30; >= 2) or gradient starts (default 8)")
     p.add_argument("--gens", type=int_at_least("--gens", 0), default=None, metavar="N",
                    help="GA generations (default 20) or gradient steps (default 100)")
+    p.add_argument("--dist", default=None, metavar="FILE.toml",
+                   help="with --robust M: draw the M plants from this distribution file (e.g. identify's posterior.toml)")
     p.add_argument("--robust", type=int_at_least("--robust", 1), default=None, metavar="M",
                    help="number of perturbed plants + initial states per candidate (default 1: nominal)")
     p.add_argument("--reduce", default=None, choices=("mean", "cvar"), help="batch fitness: mean (default) or cvar")
@@ -214,6 +216,13 @@ def _resolve(args):
         kw = {k: v for k, v in given.items() if v is not None}
         if args.x0 is not None:
             kw["x0"] = tuple(floats(args.x0, 4, "--x0"))
+        if args.dist is not None:
+            if (args.robust or 1) < 2:
+                raise CliError("--dist needs --robust M (M >= 2 plants drawn from it)")
+            try:
+                kw["scenario_dist"] = Path(args.dist).read_text()
+            except OSError as e:
+                raise CliError(f"--dist: cannot read {args.dist!r}: {e.strerror}") from None
         fcfg = FitnessConfig(**kw)
         problem = Problem(loop, space, plant, fcfg, preset_name=preset_name)
         method = args.method or "ga"

@@ -8,7 +8,9 @@ measured angles minus the predicted ones, per channel divided by a noise scale
 .. math:: L(z, x) = \sum_{s,k,c} \rho\big(r_{skc}\big), \quad
           \rho(r) = \begin{cases} r^2/2 & |r| \le \kappa \\ \kappa |r| - \kappa^2/2 & |r| > \kappa \end{cases}
 
-(``kappa = 1.345``: 95 % efficiency under Gaussian noise), minimized by iteratively
+(``kappa = 3``: 99.5 % efficiency under Gaussian noise, yet a residual of 10 sigma weighs
+like 3, not 100; the textbook 1.345 made the intervals of the synthetic recovery too narrow,
+see ``docs/identification.md``), minimized by iteratively
 reweighted Gauss-Newton with Marquardt damping. :math:`\sigma` is re-estimated from the
 residuals' median absolute deviation between rounds (an M-estimate of scale).
 
@@ -54,7 +56,7 @@ from .space import FitSpace
 
 __all__ = ["FitConfig", "FitResult", "fit", "initial_states", "fit_states", "predict_segments", "default_n_sub"]
 
-HUBER = 1.345
+HUBER = 3.0
 
 
 class FitConfig(NamedTuple):
