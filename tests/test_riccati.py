@@ -1,0 +1,193 @@
+"""ripjax.riccati against python-control / SciPy, under vmap, and its implicit gradients."""
+
+import control
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg as sl
+
+import ripjax
+from ripjax import riccati
+from ripjax.closed_loop import build
+from ripjax.controllers.lqg import kalman_design
+
+
+def rel(a, b):
+    a, b = np.asarray(a), np.asarray(b)
+    return float(np.abs(a - b).max() / np.abs(b).max())
+
+
+def hewer_refine(A, B, Q, R, P, steps=3):
+    """Newton (Hewer) steps from ``P`` with SciPy's Stein solver: an independent refinement."""
+    for _ in range(steps):
+        K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+        P = sl.solve_discrete_lyapunov((A - B @ K).T, Q + K.T @ R @ K)
+    return np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A), P
+
+
+def preset_design(name):
+    """A_d, B_d, C and the default weights of the preset's LQG loop (the existing design path)."""
+    loop = build("lqg", ripjax.preset(name), preset_name=name)
+    g, cfg = loop.gains, loop.config
+    A, B = np.asarray(g["Ad"]), np.asarray(g["Bd"])[:, None]
+    Q, R = np.diag(cfg["lqr"]["Q"]), np.array([[cfg["lqr"]["R"]]])
+    Vd, Vn = np.diag(cfg["kalman"]["Vd"]), np.diag(cfg["kalman"]["Vn"])
+    return A, B, np.asarray(g["C"]), Q, R, Vd, Vn, g
+
+
+def rel_residual(A, B, Q, R, P):
+    return float(np.linalg.norm(riccati.dare_residual(A, B, Q, R, P)) / np.linalg.norm(P))
+
+
+@pytest.mark.parametrize("name", sorted(ripjax.PRESETS))
+def test_dlqr_matches_python_control_on_presets(name):
+    A, B, C, Q, R, Vd, Vn, g = preset_design(name)
+    K, P, ok = riccati.dlqr(A, B, Q, R)
+    assert bool(ok)
+    Kc, Pc, _ = control.dlqr(A, B, Q, R)
+    if name == "thesis":
+        # cond(P) ~ 1e11: SciPy's solution has a DARE residual of 2e-9 ||P|| (ours: ~1e-13) and
+        # is off by ~1e-5 relative; three Newton steps on it (SciPy's Stein solver) agree with ours.
+        assert rel_residual(A, B, Q, R, Pc) > 100 * rel_residual(A, B, Q, R, np.asarray(P))
+        Kc, Pc = hewer_refine(A, B, Q, R, Pc)
+    else:
+        np.testing.assert_allclose(np.asarray(K)[0], np.asarray(g["K"]), rtol=1e-9, atol=0)  # today's gains
+    assert rel(K, Kc) < 1e-9
+    assert rel(P, Pc) < 1e-9
+
+
+@pytest.mark.parametrize("name", sorted(ripjax.PRESETS))
+def test_dlqe_matches_python_control_and_lqg_gains(name):
+    A, B, C, Q, R, Vd, Vn, g = preset_design(name)
+    L, P, ok = riccati.dlqe(A, np.eye(4), C, Vd, Vn)
+    assert bool(ok)
+    Lp, Pc, _ = control.dlqe(A, np.eye(4), C, Vd, Vn)
+    assert rel(P, Pc) < 1e-9
+    assert rel(A @ np.asarray(L), Lp) < 1e-9  # python-control's predictor gain is A L_f
+    assert rel(L, g["L"]) < 1e-9  # the filter gain lqg_gains computes today
+    assert rel(L, kalman_design(A, C, Vd, Vn)[0]) < 1e-9
+
+
+def random_stabilizable(rng, n, m):
+    """A random (A, B, Q, R): spectral radius up to 1.3 (unstable modes), B generic (controllable)."""
+    A = rng.standard_normal((n, n))
+    A *= rng.uniform(0.5, 1.3) / np.max(np.abs(np.linalg.eigvals(A)))
+    B = rng.standard_normal((n, m))
+    M = rng.standard_normal((n, n))
+    Q = M @ M.T / n + 1e-3 * np.eye(n)
+    N = rng.standard_normal((m, m))
+    R = N @ N.T + 0.1 * np.eye(m)
+    return A, B, Q, R
+
+
+def test_dlqr_matches_python_control_on_random_systems():
+    rng = np.random.default_rng(13)
+    solve = jax.jit(riccati.dlqr)
+    for i in range(50):
+        n = 2 + i % 5
+        A, B, Q, R = random_stabilizable(rng, n, 1 + i % 2)
+        K, P, ok = solve(A, B, Q, R)
+        Kc, Pc, _ = control.dlqr(A, B, Q, R)
+        assert bool(ok), i
+        assert rel(K, Kc) < 1e-9, i
+        assert rel(P, Pc) < 1e-9, i
+
+
+def test_spectral_radius_matches_eigvals():
+    rng = np.random.default_rng(5)
+    for n in (2, 4, 6):
+        for scale in (0.3, 0.999, 1.0, 1.7):
+            M = rng.standard_normal((n, n))
+            M *= scale / np.max(np.abs(np.linalg.eigvals(M)))
+            assert float(riccati.spectral_radius(jnp.asarray(M))) == pytest.approx(scale, rel=1e-9)
+    assert float(riccati.spectral_radius(jnp.zeros((3, 3)))) == 0.0
+    assert float(riccati.spectral_radius(jnp.asarray([[0.0, 1.0], [0.0, 0.0]]))) == 0.0  # nilpotent
+
+
+def test_vmap_over_population_of_q_matches_loop():
+    A, B, C, Q, R, Vd, Vn, g = preset_design("qube2")
+    rng = np.random.default_rng(0)
+    q0 = np.diag(Q) + np.array([0.0, 0.1, 0.0, 0.1])  # the defaults leave two weights at 0
+    qs = q0 * np.exp(rng.uniform(-1, 1, (4096, 4)))
+    f = jax.jit(jax.vmap(lambda q: riccati.dlqr(A, B, jnp.diag(q), R)))
+    K, P, ok = f(jnp.asarray(qs))
+    assert bool(jnp.all(ok))
+    one = jax.jit(lambda q: riccati.dlqr(A, B, jnp.diag(q), R))
+    for i in range(0, 4096, 8):  # every 8th member, one by one
+        Ki, Pi, oki = one(jnp.asarray(qs[i]))
+        np.testing.assert_allclose(K[i], Ki, rtol=1e-12, atol=0)
+        np.testing.assert_allclose(P[i], Pi, rtol=1e-12, atol=1e-12 * float(jnp.abs(Pi).max()))
+    for i in (0, 1234, 4095):
+        assert rel(K[i], control.dlqr(A, B, np.diag(qs[i]), R)[0]) < 1e-9
+
+
+def test_gradient_wrt_log_q_matches_central_differences():
+    A, B, C, Q, R, Vd, Vn, g = preset_design("rotpen")
+    w = jnp.asarray([0.3, -1.0, 0.2, 0.5])
+
+    def f(logq, logr):
+        K, P, _ = riccati.dlqr(A, B, jnp.diag(jnp.exp(logq)), jnp.exp(logr)[None, None])
+        return jnp.dot(K[0], w) + 1e-3 * jnp.trace(P)
+
+    x0 = jnp.log(jnp.asarray([10.0, 0.1, 10.0, 0.1]))
+    r0 = jnp.asarray(0.0)
+    gq, gr = jax.grad(f, argnums=(0, 1))(x0, r0)
+    h = 1e-5
+    for i in range(4):
+        e = jnp.zeros(4).at[i].set(h)
+        fd = (f(x0 + e, r0) - f(x0 - e, r0)) / (2 * h)
+        assert float(gq[i]) == pytest.approx(float(fd), rel=1e-6, abs=1e-9)
+    fd_r = (f(x0, r0 + h) - f(x0, r0 - h)) / (2 * h)
+    assert float(gr) == pytest.approx(float(fd_r), rel=1e-6)
+    # forward mode gives the same derivatives (the rule is a custom_jvp)
+    np.testing.assert_allclose(jax.jacfwd(f)(x0, r0), gq, rtol=1e-10)
+
+
+def test_gradient_wrt_a_b_matches_central_differences():
+    rng = np.random.default_rng(2)
+    A, B, Q, R = random_stabilizable(rng, 3, 1)
+    dA, dB = rng.standard_normal(A.shape), rng.standard_normal(B.shape)
+
+    def f(A, B):
+        K, P, _ = riccati.dlqr(A, B, Q, R)
+        return jnp.sum(K**2) + jnp.sum(P)
+
+    gA, gB = jax.grad(f, argnums=(0, 1))(jnp.asarray(A), jnp.asarray(B))
+    h = 1e-6
+    fd = (f(A + h * dA, B + h * dB) - f(A - h * dA, B - h * dB)) / (2 * h)
+    assert float(jnp.sum(gA * dA) + jnp.sum(gB * dB)) == pytest.approx(float(fd), rel=1e-6)
+
+
+def test_unstabilizable_and_undetectable_are_flagged_without_nan():
+    R = np.eye(1)
+    # mode 1.2 is not reachable from B: no stabilizing gain exists
+    K, P, ok = riccati.dlqr(np.diag([1.2, 0.5]), np.array([[0.0], [1.0]]), np.eye(2), R)
+    assert not bool(ok)
+    assert np.all(np.isfinite(K)) and np.all(np.isfinite(P))
+    # a mode on the unit circle that Q does not see: the limit leaves it at |z| = 1
+    K, P, ok = riccati.dlqr(np.diag([1.0, 0.5]), np.array([[1.0], [1.0]]), np.diag([0.0, 1.0]), R)
+    assert not bool(ok)
+    assert np.all(np.isfinite(K)) and np.all(np.isfinite(P))
+    # a population with bad members: the good ones are unaffected, nothing is NaN
+    As = jnp.stack([jnp.diag(jnp.asarray([1.2, 0.5])), jnp.asarray([[1.1, 0.1], [0.0, 0.5]])])
+    K, P, ok = jax.vmap(lambda a: riccati.dlqr(a, np.array([[0.0], [1.0]]), np.eye(2), R))(As)
+    assert ok.tolist() == [False, True]
+    assert bool(jnp.all(jnp.isfinite(K)))
+    np.testing.assert_allclose(K[1], control.dlqr(np.asarray(As[1]), np.array([[0.0], [1.0]]), np.eye(2), R)[0],
+                               rtol=1e-9)  # fmt: skip
+    # a non-detectable Kalman pair (C does not see an unstable mode, no process noise on it is irrelevant)
+    L, P, ok = riccati.dlqe(np.diag([1.2, 0.5]), np.eye(2), np.array([[0.0, 1.0]]), np.eye(2), np.eye(1))
+    assert not bool(ok) and np.all(np.isfinite(L))
+    # too few doubling steps: not converged, flagged
+    A, B, C, Q, R2, Vd, Vn, g = preset_design("qube2")
+    assert not bool(riccati.dlqr(A, B, Q, R2, max_iter=3)[2])
+
+
+def test_bad_shapes_are_refused():
+    with pytest.raises(ValueError, match="Q must have shape"):
+        riccati.dlqr(np.eye(2), np.ones((2, 1)), np.eye(3), np.eye(1))
+    with pytest.raises(ValueError, match="R must have shape"):
+        riccati.dlqr(np.eye(2), np.ones((2, 1)), np.eye(2), np.eye(2))
+    with pytest.raises(ValueError, match="G must have shape"):
+        riccati.dlqe(np.eye(2), np.eye(3), np.ones((1, 2)), np.eye(2), np.eye(1))
