@@ -195,8 +195,14 @@ def dlqr(A, B, Q, R, *, tol=None, max_iter: int = 64, rtol=None):
     entries zeroed) but meaningless. ``rtol`` defaults to ``sqrt(eps)``.
     """
     (A, B, Q, R), dtype = _prep((A, B, Q, R), ("A", "B", "Q", "R"))
-    P = solve_dare(A, B, Q, R, tol=tol, max_iter=max_iter)
+    tol = _default_tol(dtype) if tol is None else float(tol)
     rtol = float(np.sqrt(np.finfo(dtype).eps)) if rtol is None else float(rtol)
+    return _dlqr(A, B, Q, R, tol, int(max_iter), rtol)
+
+
+@functools.partial(jax.jit, static_argnums=(4, 5, 6))
+def _dlqr(A, B, Q, R, tol, max_iter, rtol):
+    P = _dare_p(A, B, Q, R, tol, max_iter)
     finite = jnp.all(jnp.isfinite(P))
     P = jnp.where(finite, P, jnp.zeros_like(P))
     K = jnp.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
@@ -224,7 +230,7 @@ def dlqe(A, G, C, Vd, Vn, *, tol=None, max_iter: int = 64, rtol=None):
     W = _sym(G @ Vd @ G.T)
     _check_shapes(A.T, C.T, W, Vn, "A", "C^T", "G Vd G^T", "Vn")
     _, P, ok = dlqr(A.T, C.T, W, Vn, tol=tol, max_iter=max_iter, rtol=rtol)
-    L = P @ C.T @ jnp.linalg.inv(C @ P @ C.T + Vn)
+    L = jnp.linalg.solve(C @ P @ C.T + Vn, C @ P).T  # P C^T (C P C^T + Vn)^{-1}, both symmetric
     L = jnp.where(jnp.all(jnp.isfinite(L)), L, jnp.zeros_like(L))
     return L, P, ok
 

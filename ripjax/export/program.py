@@ -1,0 +1,213 @@
+r"""A closed loop as a straight-line program that the emitters (:mod:`ripjax.export.emit`) print.
+
+A :class:`Program` is language-neutral: named constants (the gains, as float64 arrays),
+state variables with their initial values, and a list of assignments ``target = expr``
+run once per sample. Expressions use ``+ - * /``, comparisons (as 0/1 numbers; a product
+is a logical and), numbers, locals, constants indexed ``NAME[i]`` (flat, row-major), state
+``S.name``, the inputs ``theta``/``alpha`` and the helpers ``sin cos fabs wrap clip sel sgn``
+(``wrap(a)`` to ``[-pi, pi)``, ``sel(c, a, b)`` = ``c ? a : b``, ``sgn(0) = +1``). Every
+local is assigned once; the last statement assigns ``u``.
+
+Each builder follows its JAX controller step statement by statement (see
+:mod:`ripjax.controllers.lqg`, ``swingup``, ``supervisor``, :mod:`ripjax.export.rig`);
+the export tests run both over the same observations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..closed_loop import ClosedLoop, parse_name
+from ..params import PlantParams
+
+__all__ = ["Program", "ExportError", "build_program"]
+
+
+class ExportError(ValueError):
+    """A closed loop that cannot be exported; the message says why."""
+
+
+@dataclass
+class Program:
+    ts: float
+    v_max: float
+    consts: dict = field(default_factory=dict)  # name -> float64 array (flat) or float
+    state: dict = field(default_factory=dict)  # name -> initial value
+    body: list = field(default_factory=list)  # (target, expr); target "S.name" or a local
+    notes: list = field(default_factory=list)  # lines for the generated header comment
+
+    def const(self, name, value):
+        v = np.asarray(value, dtype=np.float64)
+        self.consts[name] = float(v) if v.ndim == 0 else v.reshape(-1)
+        return name
+
+    def let(self, target, expr):
+        self.body.append((target, expr))
+        return target
+
+
+def _dot(cname, row, ncols, vec):
+    """``sum_j C[row * ncols + j] * vec[j]`` in the order of a matrix-vector product."""
+    return "(" + " + ".join(f"{cname}[{row * ncols + j}] * {v}" for j, v in enumerate(vec)) + ")"
+
+
+def _velocity(prog: Program, gains) -> list[str]:
+    """Filtered differences of the angles (:func:`ripjax.export.rig.with_velocity_estimate`)."""
+    prog.const("VEL_A", gains["vel_a"])
+    prog.const("VEL_TS", gains["ts"])
+    for n in ("y0_prev", "y1_prev", "v0", "v1", "v_started"):
+        prog.state[n] = 0.0
+    for i, y in enumerate(("theta", "alpha")):
+        prog.let(f"vn{i}", f"VEL_A * S.v{i} + (1.0 - VEL_A) * ({y} - S.y{i}_prev) / VEL_TS")
+        prog.let(f"vel{i}", f"sel(S.v_started, vn{i}, 0.0)")
+    prog.let("S.v0", "vel0")
+    prog.let("S.v1", "vel1")
+    prog.let("S.y0_prev", "theta")
+    prog.let("S.y1_prev", "alpha")
+    prog.let("S.v_started", "1.0")
+    return ["theta", "vel0", "alpha", "vel1"]
+
+
+def _lqr(prog: Program, g, x, p: str) -> str:
+    K = prog.const(f"{p}K", g["K"])
+    prog.const(f"{p}THETA_REF", g["theta_ref"])
+    e = [f"({x[0]} - {p}THETA_REF)", x[1], f"wrap({x[2]} - PI)", x[3]]
+    return prog.let(f"{p.lower()}u", "-" + _dot(K, 0, 4, e))
+
+
+def _lqg(prog: Program, g, p: str) -> str:
+    l_ = p.lower()
+    for nm in ("K", "Ad", "Bd", "C", "L"):
+        prog.const(f"{p}{nm.upper()}", g[nm])
+    prog.const(f"{p}THETA_REF", g["theta_ref"])
+    for i in range(4):
+        prog.state[f"{l_}e{i}"] = 0.0
+    prog.state[f"{l_}started"] = 0.0
+    prog.let(f"{l_}y0", f"theta - {p}THETA_REF")
+    prog.let(f"{l_}y1", "wrap(alpha - PI)")
+    e = [f"S.{l_}e{i}" for i in range(4)]
+    for i in range(4):
+        prog.let(f"{l_}pr{i}", f"{_dot(p + 'AD', i, 4, e)} + {p}BD[{i}] * S.u_prev")
+    pr = [f"{l_}pr{i}" for i in range(4)]
+    prog.let(f"{l_}in0", f"{l_}y0 - {_dot(p + 'C', 0, 4, pr)}")
+    prog.let(f"{l_}in1", f"wrap({l_}y1 - {_dot(p + 'C', 1, 4, pr)})")
+    inn = [f"{l_}in0", f"{l_}in1"]
+    first = [f"{l_}y0", "0.0", f"{l_}y1", "0.0"]
+    for i in range(4):
+        prog.let(f"{l_}po{i}", f"{pr[i]} + {_dot(p + 'L', i, 2, inn)}")
+        prog.let(f"{l_}eh{i}", f"sel(S.{l_}started, {l_}po{i}, {first[i]})")
+    eh = [f"{l_}eh{i}" for i in range(4)]
+    for i in range(4):
+        prog.let(f"S.{l_}e{i}", eh[i])
+    prog.let(f"S.{l_}started", "1.0")
+    return prog.let(f"{l_}u", "-" + _dot(p + "K", 0, 4, eh))
+
+
+def _energy_terms(prog, p, j_hat, mgl, x):
+    prog.const(f"{p}J_HAT", j_hat)
+    prog.const(f"{p}MGL", mgl)
+    l_ = p.lower()
+    return prog.let(f"{l_}en", f"0.5 * {p}J_HAT * {x[3]} * {x[3]} + {p}MGL * (1.0 - cos({x[2]}))")
+
+
+def _energy(prog: Program, g, x, p: str) -> str:
+    l_ = p.lower()
+    m = PlantParams(*np.asarray(g["model"], dtype=np.float64).tolist())
+    j_hat = m.J_p + m.m_p * m.l_1**2
+    k_u = m.eta_g * m.K_g * m.eta_m * m.k_t / m.R_m
+    for nm in ("mu", "a_max", "e_ref", "k_c", "k_cd"):
+        prog.const(f"{p}{nm.upper()}", g[nm])
+    prog.const(f"{p}KMC", m.m_p * m.l_a * m.l_1)  # k = m_p l_a l_1
+    prog.const(f"{p}M11", m.J_a + m.m_p * m.l_a**2)
+    prog.const(f"{p}B_P", m.b_p)
+    prog.const(f"{p}B_A", m.b_a)
+    prog.const(f"{p}K_U", k_u)
+    prog.const(f"{p}K_TH", k_u * m.K_g * m.k_m)
+    en = _energy_terms(prog, p, j_hat, m.m_p * m.g * m.l_1, x)
+    th, thd, al, ald = x
+    prog.let(f"{l_}a0", f"-{p}MU * ({p}E_REF - {en}) * sgn({ald} * cos({al}))")
+    prog.let(f"{l_}a", f"clip({l_}a0 - {p}K_C * {th} - {p}K_CD * {thd}, -{p}A_MAX, {p}A_MAX)")
+    # arm_acceleration_to_voltage
+    prog.let(f"{l_}s", f"sin({al})")
+    prog.let(f"{l_}c", f"cos({al})")
+    prog.let(f"{l_}s2", f"2.0 * {l_}s * {l_}c")
+    prog.let(f"{l_}r2", f"-{p}B_P * {ald} + 0.5 * {p}J_HAT * {l_}s2 * {thd} * {thd} - {p}MGL * {l_}s")
+    prog.let(f"{l_}aldd", f"({l_}r2 - {p}KMC * {l_}c * {l_}a) / {p}J_HAT")
+    prog.let(f"{l_}m11", f"{p}M11 + {p}J_HAT * {l_}s * {l_}s")
+    prog.let(f"{l_}tau", f"{l_}m11 * {l_}a + {p}KMC * {l_}c * {l_}aldd + {p}B_A * {thd} "
+                         f"+ {p}J_HAT * {l_}s2 * {thd} * {ald} - {p}KMC * {l_}s * {ald} * {ald}")  # fmt: skip
+    return prog.let(f"{l_}u", f"({l_}tau + {p}K_TH * {thd}) / {p}K_U")
+
+
+def _pd(prog: Program, g, x, p: str, scale: str) -> str:
+    l_ = p.lower()
+    for nm in ("kp_theta", "kd_theta", "kp_alpha", "kd_alpha"):
+        prog.const(f"{p}{nm.upper()}", g[nm])
+    prog.let(f"{l_}thr", f"clip(-{scale} * ({p}KP_ALPHA * wrap({x[2]}) + {p}KD_ALPHA * {x[3]}), -PI, PI)")
+    return prog.let(f"{l_}u", f"{p}KP_THETA * ({l_}thr - {x[0]}) - {p}KD_THETA * {x[1]}")
+
+
+def _ebpd(prog: Program, g, x, p: str) -> str:
+    l_ = p.lower()
+    en = _energy_terms(prog, p, g["j_hat"], g["mgl"], x)
+    prog.const(f"{p}E_REF", g["e_ref"])
+    prog.const(f"{p}E_UP", g["e_up"])
+    prog.let(f"{l_}scale", f"({p}E_REF - {en}) / {p}E_UP")
+    return _pd(prog, g, x, p, f"{l_}scale")
+
+
+def _swing(prog, kind, g, x, p):
+    if kind == "energy":
+        return _energy(prog, g, x, p)
+    if kind == "pd":
+        return _pd(prog, g, x, p, "1.0")
+    return _ebpd(prog, g, x, p)
+
+
+def _stab(prog, kind, g, x, p):
+    if kind == "lqr":
+        return _lqr(prog, g, x, p)
+    return _lqg(prog, g, p)
+
+
+def build_program(loop: ClosedLoop, v_max: float, rig_gains=None) -> Program:
+    """The program of ``loop`` (as wrapped by :func:`ripjax.export.rig.rig_loop`: ``rig_gains``
+    are the wrapped gains, or None for a loop that reads only the angles)."""
+    sw, st = parse_name(loop.name)
+    if st == "l1-lqg":
+        raise ExportError(
+            f"cannot export {loop.name!r}: the L1-adaptive augmentation is not exported yet "
+            "(exportable: lqr, lqg, energy, pd, ebpd and SWINGUP+lqr/lqg)"
+        )
+    if not (np.isfinite(v_max) and v_max > 0):
+        raise ExportError(f"v_max must be a finite number > 0 [V], got {v_max}")
+    prog = Program(ts=float(loop.ctrl_dt), v_max=float(v_max))
+    prog.const("PI", np.pi)
+    prog.const("V_MAX", v_max)
+    prog.state["u_prev"] = 0.0
+    gains = loop.gains if rig_gains is None else rig_gains["ctrl"]
+    x = _velocity(prog, rig_gains) if rig_gains is not None else None
+    if sw is None:
+        u = _stab(prog, st, gains, x, "ST_")
+    elif st is None:
+        u = _swing(prog, sw, gains, x, "SW_")
+    else:
+        prog.const("SUP_ALPHA_SWITCH", gains["alpha_switch"])
+        prog.const("SUP_ALPHA_RELEASE", gains["alpha_release"])
+        prog.const("SUP_ENERGY_FRAC", gains["energy_frac"])
+        prog.const("SUP_E_REF", gains["e_ref"])
+        en = _energy_terms(prog, "SUP_", gains["j_hat"], gains["mgl"], x)
+        prog.state["mode"] = 0.0
+        prog.let("sup_err", f"fabs(wrap({x[2]} - PI))")
+        prog.let("sup_near", f"(sup_err < SUP_ALPHA_SWITCH) * (fabs(SUP_E_REF - {en}) <= SUP_ENERGY_FRAC * fabs(SUP_E_REF))")
+        prog.let("sup_fallen", "(sup_err > SUP_ALPHA_RELEASE)")
+        prog.let("sup_mode", "sel(S.mode == 0.0, sup_near, 1.0 - sup_fallen)")
+        u_sw = _swing(prog, sw, gains["swing"], x, "SW_")
+        u_st = _stab(prog, st, gains["stab"], x, "ST_")
+        prog.let("S.mode", "sup_mode")
+        u = prog.let("sup_u", f"sel(sup_mode == 1.0, {u_st}, {u_sw})")
+    prog.let("u", f"clip({u}, -V_MAX, V_MAX)")
+    prog.let("S.u_prev", "u")
+    return prog
