@@ -129,6 +129,7 @@ def dare_residual(A, B, Q, R, P):
     return A.T @ P @ A - P - BtPA.T @ jnp.linalg.solve(R + B.T @ P @ B, BtPA) + Q
 
 
+@functools.partial(jax.jit, static_argnames=("squarings",))
 def spectral_radius(M, squarings: int = 40):
     r"""``rho(M)`` from :math:`\|M^{2^m}\|^{2^{-m}}` by normalized squaring (works under jit/vmap, any device).
 

@@ -85,8 +85,8 @@ def test_dlqr_matches_python_control_on_random_systems():
     rng = np.random.default_rng(13)
     solve = jax.jit(riccati.dlqr)
     for i in range(50):
-        n = 2 + i % 5
-        A, B, Q, R = random_stabilizable(rng, n, 1 + i % 2)
+        n = 2 + i % 5  # 5 shapes (one compilation each): m = 1 for even n, 2 for odd
+        A, B, Q, R = random_stabilizable(rng, n, 1 + n % 2)
         K, P, ok = solve(A, B, Q, R)
         Kc, Pc, _ = control.dlqr(A, B, Q, R)
         assert bool(ok), i
@@ -191,3 +191,23 @@ def test_bad_shapes_are_refused():
         riccati.dlqr(np.eye(2), np.ones((2, 1)), np.eye(2), np.eye(2))
     with pytest.raises(ValueError, match="G must have shape"):
         riccati.dlqe(np.eye(2), np.eye(3), np.ones((1, 2)), np.eye(2), np.eye(1))
+
+
+def test_bench_quick_mode_gains_match_python_control(tmp_path):
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "experiments" / "bench_riccati.py"
+    spec = importlib.util.spec_from_file_location("bench_riccati", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    res = bench.main(["--quick", "--n", "16", "--out", str(tmp_path)])
+    saved = json.loads((tmp_path / "bench_riccati.json").read_text())
+    assert saved["n"] == 16 and saved["all_ok"]
+    assert 0 < saved["riccati_s"] and 0 < saved["riccati_share"] < 1.5
+    Ad, Bd, _, _, _ = bench.population(1)
+    ch = res["check"]
+    for q, r, k in zip(ch["Q"], ch["R"], ch["K"]):
+        kc = control.dlqr(Ad, Bd, np.diag(q), np.array([[r]]))[0][0]
+        assert rel(k, kc) < 1e-9
