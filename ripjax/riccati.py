@@ -54,8 +54,6 @@ repeated normalized squaring, :math:`\rho \approx \|A_{cl}^{2^{m}}\|^{2^{-m}}` w
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -118,8 +116,12 @@ def _dare_p_jvp(tol, max_iter, primals, tangents):
     E = dA - dB @ K
     M = dQ + K.T @ dR @ K + E.T @ P @ Acl + Acl.T @ P @ E
     M = _sym(M)
-    lhs = jnp.eye(n * n, dtype=A.dtype) - jnp.kron(Acl.T, Acl.T)  # row-major vec(X Y Z) = (X kron Z^T) vec Y
-    dP = jnp.linalg.solve(lhs, M.reshape(n * n)).reshape(n, n)
+    eye = jnp.eye(n * n, dtype=A.dtype)
+    lhs = eye - jnp.kron(Acl.T, Acl.T)  # row-major vec(X Y Z) = (X kron Z^T) vec Y
+    # a broken-down design (flagged ok = False by dlqr) gets zero derivatives, not NaN
+    good = jnp.all(jnp.isfinite(lhs)) & jnp.all(jnp.isfinite(P))  # primal only: the rule stays linear
+    lhs = jnp.where(good, lhs, eye)
+    dP = jnp.linalg.solve(lhs, jnp.where(good, M, 0.0).reshape(n * n)).reshape(n, n)
     return P, _sym(dP)
 
 

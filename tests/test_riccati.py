@@ -176,6 +176,9 @@ def test_unstabilizable_and_undetectable_are_flagged_without_nan():
     assert bool(jnp.all(jnp.isfinite(K)))
     np.testing.assert_allclose(K[1], control.dlqr(np.asarray(As[1]), np.array([[0.0], [1.0]]), np.eye(2), R)[0],
                                rtol=1e-9)  # fmt: skip
+    # and its gradient is finite for every member (a tuner can mask the bad ones)
+    gr = jax.grad(lambda a: jnp.sum(jax.vmap(lambda m: riccati.dlqr(m, np.array([[0.0], [1.0]]), np.eye(2), R)[0])(a)))(As)
+    assert bool(jnp.all(jnp.isfinite(gr)))
     # a non-detectable Kalman pair (C does not see an unstable mode, no process noise on it is irrelevant)
     L, P, ok = riccati.dlqe(np.diag([1.2, 0.5]), np.eye(2), np.array([[0.0, 1.0]]), np.eye(2), np.eye(1))
     assert not bool(ok) and np.all(np.isfinite(L))
