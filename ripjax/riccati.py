@@ -45,10 +45,15 @@ gain are computed from ``P`` by ordinary JAX code and differentiate through it.
 
 ``ok`` (per design): the DARE residual is at most ``rtol`` times ``max(||P||, ||Q||)``
 (Frobenius norms; ``rtol`` defaults to ``sqrt(eps)`` of the dtype, 1.5e-8 in float64),
-``P`` is finite, symmetric to ``rtol`` and positive semidefinite to ``rtol ||P||``, and the
+``P`` is finite, symmetric to ``rtol`` and positive semidefinite to ``rtol ||P||`` (the
+pivots of ``P + rtol ||P|| I`` are positive), and the
 closed loop is Schur stable, ``rho(A - BK) < 1``. The spectral radius is estimated by
 repeated normalized squaring, :math:`\rho \approx \|A_{cl}^{2^{m}}\|^{2^{-m}}` with
 ``m = 40`` (no non-symmetric eigensolver, which JAX has on CPU only).
+
+Linear algebra is plain XLA ops (a pivoted Gauss-Jordan solve, ``fori_loop``s), no LAPACK
+calls: jax 0.10.2's CPU LAPACK kernels, batched under ``vmap``, deadlocked on this project's
+shared 2-core machine (``_solve``), and plain ops also run unchanged on a GPU.
 """
 
 from __future__ import annotations
@@ -65,10 +70,54 @@ def _sym(x):
     return 0.5 * (x + jnp.swapaxes(x, -1, -2))
 
 
+def _solve(A, B):
+    """``A^{-1} B`` by Gauss-Jordan elimination with partial pivoting, in plain XLA ops.
+
+    Not ``jnp.linalg.solve``: on CPU that is a LAPACK call whose batched (vmapped) form runs
+    on JAX's thread pool, which deadlocked (all threads waiting) in a vmapped population of
+    4096 designs on a shared 2-core machine (jax 0.10.2). Small systems only (``n`` up to a
+    few dozen); ``B`` is (n,) or (n, k).
+    """
+    vec = B.ndim == 1
+    B = B[:, None] if vec else B
+    n = A.shape[0]
+    M = jnp.concatenate([A, B.astype(A.dtype)], axis=1)
+    rows = jnp.arange(n)
+
+    def body(j, M):
+        col = jnp.where(rows >= j, jnp.abs(M[:, j]), -1.0)
+        p = jnp.argmax(col)
+        rj, rp = M[j], M[p]
+        M = M.at[p].set(rj).at[j].set(rp)
+        row = M[j] / M[j, j]
+        f = M[:, j].at[j].set(0.0)
+        return (M - f[:, None] * row[None, :]).at[j].set(row)
+
+    X = jax.lax.fori_loop(0, n, body, M)[:, n:]
+    return X[:, 0] if vec else X
+
+
+def _min_pivot(S):
+    """Smallest pivot of symmetric Gaussian elimination (no pivoting) of ``S``: ``S`` is
+    positive definite iff it is > 0 (Sylvester). Plain XLA ops (see :func:`_solve`)."""
+    n = S.shape[0]
+    rows = jnp.arange(n)
+
+    def body(j, c):
+        S, m = c
+        d = S[j, j]
+        m = jnp.minimum(m, d)
+        safe = jnp.where(d > 0, d, 1.0)
+        f = jnp.where(rows > j, S[:, j] / safe, 0.0)
+        return S - f[:, None] * S[j][None, :], m
+
+    return jax.lax.fori_loop(0, n, body, (S, jnp.asarray(jnp.inf, S.dtype)))[1]
+
+
 def _sda(A, B, Q, R, tol, max_iter):
     n = A.shape[-1]
     eye = jnp.eye(n, dtype=A.dtype)
-    G = B @ jnp.linalg.solve(R, B.T)
+    G = B @ _solve(R, B.T)
     G = _sym(G)
     H = _sym(Q)
 
@@ -79,8 +128,8 @@ def _sda(A, B, Q, R, tol, max_iter):
     def body(c):
         k, Ak, Gk, Hk, _ = c
         W = eye + Gk @ Hk
-        WA = jnp.linalg.solve(W, Ak)  # W^{-1} A_k
-        WG = jnp.linalg.solve(W, Gk)  # W^{-1} G_k
+        WAG = _solve(W, jnp.concatenate([Ak, Gk], axis=1))  # W^{-1} [A_k, G_k]
+        WA, WG = WAG[:, :n], WAG[:, n:]
         A1 = Ak @ WA
         G1 = _sym(Gk + Ak @ WG @ Ak.T)
         H1 = _sym(Hk + Ak.T @ Hk @ WA)
@@ -111,7 +160,7 @@ def _dare_p_jvp(tol, max_iter, primals, tangents):
     dA, dB, dQ, dR = tangents
     P = _dare_p(A, B, Q, R, tol, max_iter)
     n = A.shape[-1]
-    K = jnp.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    K = _solve(R + B.T @ P @ B, B.T @ P @ A)
     Acl = A - B @ K
     E = dA - dB @ K
     M = dQ + K.T @ dR @ K + E.T @ P @ Acl + Acl.T @ P @ E
@@ -120,15 +169,16 @@ def _dare_p_jvp(tol, max_iter, primals, tangents):
     lhs = eye - jnp.kron(Acl.T, Acl.T)  # row-major vec(X Y Z) = (X kron Z^T) vec Y
     # a broken-down design (flagged ok = False by dlqr) gets zero derivatives, not NaN
     good = jnp.all(jnp.isfinite(lhs)) & jnp.all(jnp.isfinite(P))  # primal only: the rule stays linear
-    lhs = jnp.where(good, lhs, eye)
-    dP = jnp.linalg.solve(lhs, jnp.where(good, M, 0.0).reshape(n * n)).reshape(n, n)
+    lhs_inv = _solve(jnp.where(good, lhs, eye), eye)  # primal: the tangent map below is linear
+    lhs_inv = jnp.where(jnp.all(jnp.isfinite(lhs_inv)), lhs_inv, 0.0)
+    dP = (lhs_inv @ M.reshape(n * n)).reshape(n, n)
     return P, _sym(dP)
 
 
 def dare_residual(A, B, Q, R, P):
     """``A^T P A - P - A^T P B (R + B^T P B)^{-1} B^T P A + Q`` (zero at a solution)."""
     BtPA = B.T @ P @ A
-    return A.T @ P @ A - P - BtPA.T @ jnp.linalg.solve(R + B.T @ P @ B, BtPA) + Q
+    return A.T @ P @ A - P - BtPA.T @ _solve(R + B.T @ P @ B, BtPA) + Q
 
 
 @functools.partial(jax.jit, static_argnames=("squarings",))
@@ -163,7 +213,7 @@ def _check(A, B, Q, R, P, Acl, rtol):
     finite = jnp.all(jnp.isfinite(P)) & jnp.all(jnp.isfinite(Acl))
     res = jnp.linalg.norm(dare_residual(A, B, Q, R, P))
     sym = jnp.linalg.norm(P - P.T) <= rtol * nP
-    psd = jnp.min(jnp.linalg.eigvalsh(_sym(P))) >= -rtol * nP
+    psd = (nP == 0) | (_min_pivot(_sym(P) + rtol * nP * jnp.eye(P.shape[0], dtype=P.dtype)) > 0)
     stable = spectral_radius(Acl) < 1.0
     return finite & (res <= rtol * scale) & sym & psd & stable
 
@@ -208,7 +258,7 @@ def _dlqr(A, B, Q, R, tol, max_iter, rtol):
     P = _dare_p(A, B, Q, R, tol, max_iter)
     finite = jnp.all(jnp.isfinite(P))
     P = jnp.where(finite, P, jnp.zeros_like(P))
-    K = jnp.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    K = _solve(R + B.T @ P @ B, B.T @ P @ A)
     K = jnp.where(jnp.all(jnp.isfinite(K)), K, jnp.zeros_like(K))
     ok = finite & _check(A, B, Q, R, P, A - B @ K, rtol)
     return K, P, ok
@@ -233,7 +283,7 @@ def dlqe(A, G, C, Vd, Vn, *, tol=None, max_iter: int = 64, rtol=None):
     W = _sym(G @ Vd @ G.T)
     _check_shapes(A.T, C.T, W, Vn, "A", "C^T", "G Vd G^T", "Vn")
     _, P, ok = dlqr(A.T, C.T, W, Vn, tol=tol, max_iter=max_iter, rtol=rtol)
-    L = jnp.linalg.solve(C @ P @ C.T + Vn, C @ P).T  # P C^T (C P C^T + Vn)^{-1}, both symmetric
+    L = _solve(C @ P @ C.T + Vn, C @ P).T  # P C^T (C P C^T + Vn)^{-1}, both symmetric
     L = jnp.where(jnp.all(jnp.isfinite(L)), L, jnp.zeros_like(L))
     return L, P, ok
 
