@@ -132,7 +132,8 @@ def test_gradient_wrt_log_q_matches_central_differences():
 
     x0 = jnp.log(jnp.asarray([10.0, 0.1, 10.0, 0.1]))
     r0 = jnp.asarray(0.0)
-    gq, gr = jax.grad(f, argnums=(0, 1))(x0, r0)
+    gq, gr = jax.jit(jax.grad(f, argnums=(0, 1)))(x0, r0)
+    f = jax.jit(f)
     h = 1e-5
     for i in range(4):
         e = jnp.zeros(4).at[i].set(h)
@@ -153,7 +154,8 @@ def test_gradient_wrt_a_b_matches_central_differences():
         K, P, _ = riccati.dlqr(A, B, Q, R)
         return jnp.sum(K**2) + jnp.sum(P)
 
-    gA, gB = jax.grad(f, argnums=(0, 1))(jnp.asarray(A), jnp.asarray(B))
+    gA, gB = jax.jit(jax.grad(f, argnums=(0, 1)))(jnp.asarray(A), jnp.asarray(B))
+    f = jax.jit(f)
     h = 1e-6
     fd = (f(A + h * dA, B + h * dB) - f(A - h * dA, B - h * dB)) / (2 * h)
     assert float(jnp.sum(gA * dA) + jnp.sum(gB * dB)) == pytest.approx(float(fd), rel=1e-6)
