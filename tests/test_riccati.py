@@ -81,17 +81,32 @@ def random_stabilizable(rng, n, m):
     return A, B, Q, R
 
 
+def embed(A, B, Q, R, n=6, m=2):
+    """``(A, B, Q, R)`` inside an ``(n, m)`` problem: extra states with ``A = 0``, ``Q = I``, not
+    actuated, extra inputs that act on nothing with ``R = I``. Then ``P = diag(P, I)`` and
+    ``K = [[K, 0], [0, 0]]``: one compiled shape for systems of every size."""
+    k, j = A.shape[0], B.shape[1]
+    Ae, Be, Qe, Re = np.zeros((n, n)), np.zeros((n, m)), np.eye(n), np.eye(m)
+    Ae[:k, :k], Be[:k, :j], Qe[:k, :k], Re[:j, :j] = A, B, Q, R
+    return Ae, Be, Qe, Re
+
+
 def test_dlqr_matches_python_control_on_random_systems():
     rng = np.random.default_rng(13)
-    solve = jax.jit(riccati.dlqr)
-    for i in range(50):
-        n = 2 + i % 5  # 5 shapes (one compilation each): m = 1 for even n, 2 for odd
-        A, B, Q, R = random_stabilizable(rng, n, 1 + n % 2)
-        K, P, ok = solve(A, B, Q, R)
+    systems = [random_stabilizable(rng, 2 + i % 5, 1 + (i // 5) % 2) for i in range(50)]  # n = 2..6, m = 1, 2
+    Ae, Be, Qe, Re = (jnp.asarray(np.stack(v)) for v in zip(*(embed(*s) for s in systems)))
+    K, P, ok = jax.jit(jax.vmap(riccati.dlqr))(Ae, Be, Qe, Re)
+    assert bool(jnp.all(ok))
+    for i, (A, B, Q, R) in enumerate(systems):
+        n, m = B.shape
         Kc, Pc, _ = control.dlqr(A, B, Q, R)
-        assert bool(ok), i
-        assert rel(K, Kc) < 1e-9, i
-        assert rel(P, Pc) < 1e-9, i
+        assert rel(K[i][:m, :n], Kc) < 1e-9, i
+        assert rel(P[i][:n, :n], Pc) < 1e-9, i
+        np.testing.assert_allclose(P[i][n:, n:], np.eye(6 - n), atol=1e-12)  # the embedding's part
+        assert float(jnp.abs(K[i][m:]).max(initial=0.0) + jnp.abs(K[i][:, n:]).max(initial=0.0)) < 1e-12
+    # and one genuinely small shape solved as it is
+    A, B, Q, R = systems[0]
+    assert rel(riccati.dlqr(A, B, Q, R)[0], control.dlqr(A, B, Q, R)[0]) < 1e-9
 
 
 def test_spectral_radius_matches_eigvals():
