@@ -1,0 +1,139 @@
+r"""Policies: a small MLP over the env's observation, and the bridge back into the simulator.
+
+A policy is ``u = v_scale * tanh(f_net(s * obs))`` [V], with ``f_net`` an MLP (tanh hidden
+layers, linear output), ``s`` a fixed per-feature input scale (velocities divided by
+10 rad/s) and ``v_scale`` the nominal plant's ``V_max``. Its parameters are a pytree
+(``{"layers": [(W, b), ...], "v_scale": V}``): an ES population ``vmap``s over it.
+
+:func:`policy_controller` wraps a policy as a ripjax
+:class:`~ripjax.controllers.Controller`: its ``cstate`` repeats the env's observation
+pipeline (the velocity estimate's low-pass and the optional one-sample delay) on the
+encoder angles ``obs.y``, so that the policy sees in :func:`ripjax.rollout`,
+``ripjax.sweep.run_sweep`` and ``ripjax.viz`` what it saw in training; its gains are the
+policy's parameters. ``record()["mode"]`` is 1 while the measured pendulum is within
+``engage_angle`` (30 deg, the supervisor's switching angle) of upright, so that the
+rollout's ``swingup_time`` (the start of the first stretch of 1 s inside it) means what it
+means for the supervisor's loops. :func:`policy_closed_loop` makes a
+:class:`~ripjax.closed_loop.ClosedLoop` of it for the sweep and the recordings.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..closed_loop import ClosedLoop
+from ..controllers.base import Controller
+from ..sensors import Sensor
+from .core import EnvConfig, obs_size
+
+__all__ = ["init_mlp", "mlp_apply", "obs_scale", "policy_controller", "policy_closed_loop", "sweep_policy", "count_params"]
+
+
+def obs_scale(kind: str) -> np.ndarray:
+    """Fixed input scale per feature: angles and sin/cos as they are, velocities / 10 rad/s."""
+    return {"sincos": np.array([1, 1, 1, 1, 0.1, 0.1]), "angles": np.array([1, 1, 0.1, 0.1]),
+            "state": np.array([1, 0.1, 1, 0.1])}[kind]  # fmt: skip
+
+
+def init_mlp(key, obs_kind: str, hidden=(32, 32), v_scale: float = 10.0, dtype=jnp.float32, out_scale: float = 0.1):
+    """Policy parameters: Glorot-normal hidden layers, zero biases, a small output layer."""
+    sizes = (obs_size(obs_kind), *hidden, 1)
+    layers = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        key, k = jax.random.split(key)
+        std = math.sqrt(2.0 / (a + b)) * (out_scale if i == len(sizes) - 2 else 1.0)
+        layers.append((std * jax.random.normal(k, (a, b), dtype), jnp.zeros((b,), dtype)))
+    return {"layers": layers, "v_scale": jnp.asarray(v_scale, dtype)}
+
+
+def count_params(params) -> int:
+    return int(sum(np.size(v) for v in jax.tree_util.tree_leaves(params["layers"])))
+
+
+def mlp_apply(params, obs, obs_kind: str):
+    """The voltage [V] for one observation (shape ``(obs_size,)``)."""
+    h = obs * jnp.asarray(obs_scale(obs_kind), obs.dtype)
+    layers = params["layers"]
+    for W, b in layers[:-1]:
+        h = jnp.tanh(h @ W.astype(h.dtype) + b.astype(h.dtype))
+    W, b = layers[-1]
+    out = (h @ W.astype(h.dtype) + b.astype(h.dtype))[0]
+    return params["v_scale"].astype(h.dtype) * jnp.tanh(out)
+
+
+@functools.cache
+def policy_controller(config: EnvConfig, engage_angle: float = math.pi / 6) -> Controller:
+    """The MLP policy trained on an env with ``config`` as a ripjax controller (see the
+    module docstring). Gains: the policy's parameters. Its sample time must be the env's
+    ``ctrl_dt`` (``RolloutConfig(dt=config.dt, ctrl_every=config.ctrl_every)``)."""
+    kind, T = config.obs, config.ctrl_dt
+    a = float(np.exp(-2.0 * np.pi * config.vel_cutoff_hz * T)) if config.vel_cutoff_hz > 0 else 0.0
+
+    def features(y, w):
+        if kind == "angles":
+            return jnp.stack([y[0], y[1], w[0], w[1]])
+        return jnp.stack([jnp.cos(y[0]), jnp.sin(y[0]), jnp.cos(y[1]), jnp.sin(y[1]), w[0], w[1]])
+
+    def init(gains, x0):
+        dt = jnp.asarray(x0).dtype
+        z2 = jnp.zeros(2, dt)
+        return {"y": z2, "w": z2, "obs_prev": jnp.zeros(obs_size(kind), dt), "first": jnp.ones((), bool),
+                "mode": jnp.zeros((), jnp.int32)}  # fmt: skip
+
+    def step(gains, cs, obs, t):
+        del t
+        y = jnp.asarray(obs.y)
+        if kind == "state":
+            feat = jnp.asarray(obs.x)
+            w = cs["w"]
+        else:
+            d = (y - cs["y"]) / T
+            w = jnp.where(cs["first"], jnp.zeros_like(y), a * cs["w"] + (1.0 - a) * d)
+            feat = features(y, w)
+        o = jnp.where(cs["first"], feat, cs["obs_prev"]) if config.delay else feat
+        u = mlp_apply(gains, o.astype(y.dtype), kind)
+        e = (y[1] - 2.0 * np.pi * jnp.floor(y[1] / (2.0 * np.pi))) - np.pi
+        mode = (jnp.abs(e) < engage_angle).astype(jnp.int32)
+        return u, {"y": y, "w": w, "obs_prev": feat, "first": jnp.zeros((), bool), "mode": mode}
+
+    def record(cs):
+        return {"mode": cs["mode"]}
+
+    return Controller(init=init, step=step, record=record, name=f"mlp-policy[{kind}]")
+
+
+def policy_closed_loop(params, config: EnvConfig, *, noise_std=(0.0, 0.0), counts_per_rev: float = 2048.0,
+                       name: str = "mlp-policy") -> ClosedLoop:  # fmt: skip
+    """A :class:`~ripjax.closed_loop.ClosedLoop` of the policy: controller, gains (the
+    policy's parameters), ``ctrl_dt`` and the encoder model the env used (2048 counts,
+    ``noise_std``). For :func:`ripjax.rollout` use ``loop.controller``, ``loop.gains``,
+    ``sensor=loop.sensor`` and ``RolloutConfig(dt=config.dt, ctrl_every=config.ctrl_every)``."""
+    sensor = Sensor(noise_std=jnp.asarray(noise_std, jnp.float64), counts_per_rev=jnp.asarray(float(counts_per_rev)))
+    return ClosedLoop(name=name, controller=policy_controller(config), gains=params, ctrl_dt=config.ctrl_dt,
+                      sensor=sensor, config={"timing": {"ctrl_dt": config.ctrl_dt}})  # fmt: skip
+
+
+def sweep_policy(params, config: EnvConfig, model, dist, *, n: int, seed: int = 0, duration: float = 5.0,
+                 noise_std=(0.0, 0.0), counts_per_rev: float = 2048.0, dtype: str = "float32", **kw) -> dict:  # fmt: skip
+    """``ripjax.sweep.run_sweep`` of the policy (the summary dict; see ``docs/sweeps.md``).
+
+    The sweep picks the start states that a distribution file leaves out by the loop's
+    name (hanging for a swing-up, +-15.66 deg for a stabilizer); a policy for
+    ``task="swingup"`` runs under the name ``"energy"`` for that choice and ``"lqr"`` for
+    ``"balance"``, and the summary's ``controller`` is set back to the policy's name."""
+    from ..sweep import run_sweep
+
+    if "out" in kw:
+        raise ValueError("sweep_policy: out is not supported (the files would name the stand-in); save the returned summary")
+    loop = policy_closed_loop(params, config, noise_std=noise_std, counts_per_rev=counts_per_rev)
+    stand_in = "energy" if config.task == "swingup" else "lqr"
+    res = run_sweep(loop._replace(name=stand_in), model, dist, n=n, seed=seed, duration=duration, dt=config.dt,
+                    dtype=dtype, **kw)  # fmt: skip
+    if res is not None:
+        res["controller"] = loop.name
+    return res
+
