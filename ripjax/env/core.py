@@ -71,6 +71,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..fastmath import sincos
 from ..integrate import rk4_step
 from ..params import PlantParams, preset
 from ..rollout import RolloutConfig
@@ -166,18 +167,19 @@ class EnvParams(NamedTuple):
 
 
 class EnvState(NamedTuple):
-    """The env's state; the plant state as four scalars (contiguous vectors under vmap).
-
-    ``y``: the last encoder reading (2,); ``w``: the velocity estimate (2,); ``obs_prev``:
-    the observation of the last sample (for ``delay``); ``t_last_out``: the last time
+    """The env's state, every leaf a scalar (a contiguous vector under vmap: what the CPU's
+    SIMD units want). ``y_*``: the last encoder reading; ``w_*``: the velocity estimate; ``obs_prev``:
+    the observation of the last sample (for ``delay``; empty without); ``t_last_out``: the last time
     [s] out of the upright band (the rollout's metric); ``done``: terminated."""
 
     theta: Any
     theta_dot: Any
     alpha: Any
     alpha_dot: Any
-    y: Any
-    w: Any
+    y_theta: Any
+    y_alpha: Any
+    w_theta: Any
+    w_alpha: Any
     obs_prev: Any
     u_prev: Any
     step: Any
@@ -186,7 +188,18 @@ class EnvState(NamedTuple):
 
     @property
     def x(self):
+        """The true state ``(theta, theta_dot, alpha, alpha_dot)`` (shape ``(..., 4)``)."""
         return jnp.stack([self.theta, self.theta_dot, self.alpha, self.alpha_dot], axis=-1)
+
+    @property
+    def y(self):
+        """The last encoder reading ``(theta, alpha)`` (shape ``(..., 2)``)."""
+        return jnp.stack([self.y_theta, self.y_alpha], axis=-1)
+
+    @property
+    def w(self):
+        """The velocity estimate ``(theta, alpha)`` (shape ``(..., 2)``)."""
+        return jnp.stack([self.w_theta, self.w_alpha], axis=-1)
 
 
 def _e_alpha(alpha):
@@ -220,21 +233,25 @@ class FurutaEnv:
 
     # ------------------------------------------------------------------ reset
     def initial_state(self, key, params: EnvParams):
-        """A start state ``(4,)`` of the task (module docstring)."""
+        """A start state ``(4,)`` of the task (module docstring); one random draw of two
+        uniforms (cheap: an auto-reset draws it for every env at every step)."""
         c = self.config
         dtype = jnp.asarray(params.plant.g).dtype
+        r = jax.random.uniform(key, (2,), dtype)
         if c.task == "swingup":
-            a = jax.random.uniform(key, (), dtype, -c.init_alpha, c.init_alpha)
+            a = c.init_alpha * (2.0 * r[0] - 1.0)
         else:
-            k1, k2 = jax.random.split(key)
-            tilt = jax.random.uniform(k1, (), dtype, 0.0, c.init_tilt)
-            a = jnp.pi + jnp.where(jax.random.bernoulli(k2), tilt, -tilt)
+            tilt = c.init_tilt * r[0]
+            a = jnp.pi + jnp.where(r[1] < 0.5, tilt, -tilt)
         z = jnp.zeros((), dtype)
         return jnp.stack([z, z, a, z])
 
     def reset(self, key, params: EnvParams):
         """``(obs, state)``: a task start (``initial_state``), read through the sensor."""
-        k_x, k_y = jax.random.split(key)
+        if self.config.sensor_noise:
+            k_x, k_y = jax.random.split(key)
+        else:
+            k_x = k_y = key  # the reading draws nothing
         return self.reset_to(k_y, params, self.initial_state(k_x, params))
 
     def reset_to(self, key, params: EnvParams, x0):
@@ -243,14 +260,14 @@ class FurutaEnv:
         dtype = jnp.asarray(params.plant.g).dtype
         x0 = jnp.asarray(x0, dtype)
         y = self._measure(params, x0, key, dtype)
-        w = jnp.zeros(2, dtype)
         z = jnp.zeros((), dtype)
         # as the rollout: t_last_out is the last time out of the band, 0 if never
-        state = EnvState(theta=x0[0], theta_dot=x0[1], alpha=x0[2], alpha_dot=x0[3], y=y, w=w,
-                         obs_prev=jnp.zeros(obs_size(self.config.obs), dtype), u_prev=z,
+        state = EnvState(theta=x0[0], theta_dot=x0[1], alpha=x0[2], alpha_dot=x0[3], y_theta=y[0], y_alpha=y[1],
+                         w_theta=z, w_alpha=z,
+                         obs_prev=jnp.zeros(obs_size(self.config.obs) if self.config.delay else 0, dtype), u_prev=z,
                          step=jnp.zeros((), jnp.int32), t_last_out=z, done=jnp.zeros((), bool))  # fmt: skip
-        obs = self._features(state, y, w)
-        return obs, state._replace(obs_prev=obs)
+        obs = self._features(state)
+        return obs, (state._replace(obs_prev=obs) if self.config.delay else state)
 
     # ------------------------------------------------------------------ step
     def _measure(self, params: EnvParams, xs, key, dtype):
@@ -262,13 +279,19 @@ class FurutaEnv:
             return jnp.where(cpr > 0, q * jnp.round(y / q), y)  # ripjax.sensors.measure without noise
         return measure(sensor, xs, key).astype(dtype)
 
-    def _features(self, s: EnvState, y, w):
+    def observation(self, s: EnvState):
+        """The observation of the state ``s`` without the delay (module docstring)."""
+        return self._features(s)
+
+    def _features(self, s: EnvState):
         kind = self.config.obs
         if kind == "state":
-            return jnp.stack([s.theta, s.theta_dot, s.alpha, s.alpha_dot])
+            return jnp.stack([s.theta, s.theta_dot, s.alpha, s.alpha_dot], axis=-1)
         if kind == "angles":
-            return jnp.stack([y[0], y[1], w[0], w[1]])
-        return jnp.stack([jnp.cos(y[0]), jnp.sin(y[0]), jnp.cos(y[1]), jnp.sin(y[1]), w[0], w[1]])
+            return jnp.stack([s.y_theta, s.y_alpha, s.w_theta, s.w_alpha], axis=-1)
+        st, ct = sincos(s.y_theta)
+        sa, ca = sincos(s.y_alpha)
+        return jnp.stack([ct, st, ca, sa, s.w_theta, s.w_alpha], axis=-1)
 
     def step(self, key, state: EnvState, action, params: EnvParams):
         """``(obs, state, reward, terminated, truncated, info)`` after one controller sample.
@@ -302,19 +325,20 @@ class FurutaEnv:
             div = div_n
         t_now = t0 + c.ctrl_dt
         y = self._measure(params, xs, key, dtype)
-        if c.vel_cutoff_hz > 0:
-            a = float(np.exp(-2.0 * np.pi * c.vel_cutoff_hz * c.ctrl_dt))
-            w = a * state.w + ((1.0 - a) / c.ctrl_dt) * (y - state.y)
+        a = float(np.exp(-2.0 * np.pi * c.vel_cutoff_hz * c.ctrl_dt)) if c.vel_cutoff_hz > 0 else 0.0
+        g = (1.0 - a) / c.ctrl_dt
+        wt = a * state.w_theta + g * (y[0] - state.y_theta)
+        wa = a * state.w_alpha + g * (y[1] - state.y_alpha)
+        new = state._replace(theta=xs[0], theta_dot=xs[1], alpha=xs[2], alpha_dot=xs[3], y_theta=y[0], y_alpha=y[1],
+                             w_theta=wt, w_alpha=wa, u_prev=u, step=state.step + 1, t_last_out=tlo)  # fmt: skip
+        feat = self._features(new)
+        if c.delay:
+            obs, new = state.obs_prev, new._replace(obs_prev=feat)
         else:
-            w = (y - state.y) / c.ctrl_dt
-        new = state._replace(theta=xs[0], theta_dot=xs[1], alpha=xs[2], alpha_dot=xs[3], y=y, w=w,
-                             u_prev=u, step=state.step + 1, t_last_out=tlo)  # fmt: skip
-        feat = self._features(new, y, w)
-        obs = state.obs_prev if c.delay else feat
-        new = new._replace(obs_prev=feat)
+            obs = feat
 
         e_al = _e_alpha(xs[2])
-        reward = (0.5 * (1.0 - jnp.cos(xs[2])) - c.c_theta * (xs[0] / c.theta_limit) ** 2
+        reward = (0.5 * (1.0 - sincos(xs[2])[1]) - c.c_theta * (xs[0] / c.theta_limit) ** 2
                   - c.c_u * (u / p.V_max) ** 2 - c.c_omega * (xs[3] / c.omega_ref) ** 2)  # fmt: skip
         terminated = num_bad | state.done | (jnp.abs(xs[0]) > c.theta_limit)
         if c.task == "balance":
@@ -333,12 +357,17 @@ class FurutaEnv:
         episode's; ``info["final_obs"]`` holds the last observation of the old one.
         ``reset_params`` (default ``params``): the plant of the next episode (domain
         randomization draws it per episode)."""
-        k_step, k_reset = jax.random.split(key)
+        if self.config.sensor_noise:
+            k_step, k_reset = jax.random.split(key)
+        else:
+            k_step = k_reset = key  # the step draws nothing
         obs, st, r, term, trunc, info = self.step(k_step, state, action, params)
         rp = params if reset_params is None else reset_params
-        obs_r, st_r = self.reset(k_reset, rp)
+        _, st_r = self.reset(k_reset, rp)
         end = term | trunc
-        obs_out = jnp.where(end, obs_r, obs)
         st_out = jax.tree_util.tree_map(lambda a, b: jnp.where(end, a, b), st_r, st)
+        # the observation of whichever state is kept (one evaluation; final_obs is dropped by
+        # XLA where the caller does not use it)
+        obs_out = jnp.where(end, st_r.obs_prev, obs) if self.config.delay else self._features(st_out)
         info = dict(info, final_obs=obs)
         return obs_out, st_out, r, term, trunc, info

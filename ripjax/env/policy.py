@@ -27,6 +27,7 @@ import numpy as np
 
 from ..closed_loop import ClosedLoop
 from ..controllers.base import Controller
+from ..fastmath import sincos
 from ..sensors import Sensor
 from .core import EnvConfig, obs_size
 
@@ -76,7 +77,9 @@ def policy_controller(config: EnvConfig, engage_angle: float = math.pi / 6) -> C
     def features(y, w):
         if kind == "angles":
             return jnp.stack([y[0], y[1], w[0], w[1]])
-        return jnp.stack([jnp.cos(y[0]), jnp.sin(y[0]), jnp.cos(y[1]), jnp.sin(y[1]), w[0], w[1]])
+        st, ct = sincos(y[0])
+        sa, ca = sincos(y[1])
+        return jnp.stack([ct, st, ca, sa, w[0], w[1]])
 
     def init(gains, x0):
         dt = jnp.asarray(x0).dtype
