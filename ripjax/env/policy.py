@@ -137,6 +137,6 @@ def sweep_policy(params, config: EnvConfig, model, dist, *, n: int, seed: int = 
     res = run_sweep(loop._replace(name=stand_in), model, dist, n=n, seed=seed, duration=duration, dt=config.dt,
                     dtype=dtype, **kw)  # fmt: skip
     if res is not None:
-        res["controller"] = loop.name
+        res["setup"]["controller"] = loop.name
     return res
 
