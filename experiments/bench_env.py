@@ -108,7 +108,8 @@ def _numpy_model(p, c: EnvConfig, xp=math):
         wa = a * wa + (1 - a) * (ya_n - ya) / T
         k = k + 1
         obs = (cos(yt_n), sin(yt_n), cos(ya_n), sin(ya_n), wt, wa)
-        r = 0.5 * (1 - cos(al)) - c.c_theta * (th / c.theta_limit) ** 2 - c.c_u * (v / p.V_max) ** 2 \
+        e = (al - 2 * math.pi * (al // (2 * math.pi)) if xp is math else al - 2 * np.pi * np.floor(al / (2 * np.pi))) - math.pi
+        r = (1 - c.c_band) * 0.5 * (1 - cos(al)) + c.c_band * xp.exp(-((e / c.band) ** 2)) - c.c_theta * (th / c.theta_limit) ** 2 - c.c_u * (v / p.V_max) ** 2 \
             - c.c_omega * (ald / c.omega_ref) ** 2
         end = (abs(th) > c.theta_limit) | (k >= c.max_steps)
         return [th, thd, al, ald, yt_n, ya_n, wt, wa, k], obs, r, end
@@ -244,7 +245,7 @@ def main(argv=None) -> int:
     env = FurutaEnv(c)
     params = env.default_params(plant=p)
     sizes = (1, 64, 4096)
-    scale = 0.02 if a.quick else 1.0
+    scale = 0.002 if a.quick else 1.0
     T_jax = {1: 20000, 64: 20000, 4096: 2000}
     T_gym = {1: 3000, 64: 2000, 4096: 300}
     T_np = {1: 20000, 64: 3000, 4096: 300}

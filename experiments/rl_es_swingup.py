@@ -76,14 +76,14 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t_all = time.perf_counter()
 
-    cfg = EnvConfig(task="swingup", max_steps=50 if q else 1500)
+    cfg = EnvConfig(task="swingup", max_steps=20 if q else 1500)
     env = FurutaEnv(cfg)
     plant = ripjax.preset(PRESET)
     params = env.default_params(plant=plant)
     dist = thesis_masses()
     spec = randomizer(dist, plant) if a.randomize else None
-    gens = 3 if q else a.generations
-    popsize, episodes = (8, 2) if q else (128, 4 if a.randomize else 2)
+    gens = 2 if q else a.generations
+    popsize, episodes = (4, 1) if q else (128, 4 if a.randomize else 2)
 
     def progress(g, m):
         print(f"gen {g:4d}  mean fitness {m['mean_fitness']:8.1f}  population mean {m['pop_mean']:8.1f}  "
@@ -96,7 +96,7 @@ def main(argv=None) -> int:
              **{f"b{i}": np.asarray(b) for i, (_, b) in enumerate(pol["layers"])}, v_scale=np.asarray(pol["v_scale"]))  # fmt: skip
 
     # 2. simulate on the nominal plant, next to energy+lqg
-    dur = 0.5 if q else 5.0
+    dur = 0.1 if q else 5.0
     enc = {"noise_std": [0.0, 0.0], "counts_per_rev": 2048.0}
     loop_p = policy_closed_loop(pol, cfg)
     loop_e = build("energy+lqg", plant, {"sensor": enc}, preset_name=PRESET)
@@ -113,7 +113,7 @@ def main(argv=None) -> int:
         runs[label] = res.trajectory
 
     # 3. the Monte Carlo sweep over the thesis's masses
-    n = 64 if q else 1000
+    n = 16 if q else 1000
     sweeps = {}
     s_p = sweep_policy(pol, cfg, plant, dist, n=n, seed=1, duration=dur, chunk=n, plot=False)
     s_e = run_sweep(loop_e, plant, dist, n=n, seed=1, duration=dur, dt=cfg.dt, chunk=n, plot=False)

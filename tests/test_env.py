@@ -96,7 +96,8 @@ def test_reward_closed_form_and_termination(rotpen):
     _, st = env.reset_to(jax.random.key(0), params, x0)
     obs, st1, r, te, tr, info = env.step(jax.random.key(1), st, 20.0, params)
     th, al, ald = float(st1.theta), float(st1.alpha), float(st1.alpha_dot)
-    want = 0.5 * (1 - np.cos(al)) - 0.1 * (th / 0.5) ** 2 - 0.05 * (10.0 / 10.0) ** 2 - 0.05 * (ald / 10.0) ** 2
+    e = (al - np.pi + np.pi) % (2 * np.pi) - np.pi
+    want = 0.25 * (1 - np.cos(al)) + 0.5 * np.exp(-((e / 0.1) ** 2)) - 0.1 * (th / 0.5) ** 2 - 0.05 * (10.0 / 10.0) ** 2 - 0.05 * (ald / 10.0) ** 2
     assert float(r) == pytest.approx(want, rel=1e-12)
     assert float(info["u"]) == 10.0  # clipped to V_max
     assert not bool(te) and not bool(tr)

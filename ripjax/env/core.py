@@ -37,13 +37,15 @@ lags one sample (the agent at sample ``k`` sees the measurement of ``k - 1``).
 
 **Reward** per step (dimensionless, at most 1):
 
-.. math:: r = \tfrac12 (1 - \cos\alpha) - c_\theta (\theta/\theta_{lim})^2 - c_u (V/V_{max})^2
-          - c_\omega (\dot\alpha/\omega_{ref})^2
+.. math:: r = (1 - c_b)\,\tfrac12 (1 - \cos\alpha) + c_b\,e^{-(e_\alpha / \beta)^2}
+          - c_\theta (\theta/\theta_{lim})^2 - c_u (V/V_{max})^2 - c_\omega (\dot\alpha/\omega_{ref})^2
 
-(1 upright and still, 0 hanging; ``V`` the applied voltage; defaults ``c_theta = 0.1``,
-``c_u = 0.05``, ``c_omega = 0.05``, ``omega_ref = 10`` rad/s). The rate term makes a
-pendulum that keeps whirling over the top (which averages 1/2 of the first term) a
-worse bargain than one that is caught upright.
+with ``e_alpha = wrap(alpha - pi)`` (1 upright and still, 0 hanging; ``V`` the applied
+voltage; defaults ``c_b = 0.5``, ``beta = 0.1`` rad, ``c_theta = 0.1``, ``c_u = 0.05``,
+``c_omega = 0.05``, ``omega_ref = 10`` rad/s). The rate term makes a pendulum that keeps
+whirling over the top (which averages 1/2 of the cosine term) a worse bargain than one
+that is caught upright; the narrow term pays for balancing within a few degrees, where
+the cosine term is flat (it gives 0.99 at 10 deg).
 
 **Termination**: ``|theta| > theta_limit`` (the cable of a real rig allows about
 +-90 to +-180 deg; default 135 deg), the rollout's divergence test (a non-finite state or
@@ -100,7 +102,8 @@ class EnvConfig:
     noise (``EnvParams.sensor.noise_std``; off: quantization only, and no random draw per
     step, which is most of a noiseless step's cost); theta_limit: arm-angle termination [rad];
     fall_angle: the balance task's termination [rad] from upright; c_theta, c_u, c_omega:
-    reward weights, omega_ref: the reward's pendulum-rate scale [rad/s]; init_alpha: swing-up start, ``|alpha| <=`` this [rad]; init_tilt: balance
+    reward weights, omega_ref: the reward's pendulum-rate scale [rad/s]; c_band, band:
+    the weight and width [rad] of the reward's narrow upright term; init_alpha: swing-up start, ``|alpha| <=`` this [rad]; init_tilt: balance
     start, ``|tilt| <=`` this [rad]; upright_tol, success_window: the success criterion
     (the rollout's defaults).
     """
@@ -119,6 +122,8 @@ class EnvConfig:
     c_u: float = 0.05
     c_omega: float = 0.05
     omega_ref: float = 10.0
+    c_band: float = 0.5
+    band: float = 0.1
     init_alpha: float = 0.1
     init_tilt: float = THESIS_TILT
     upright_tol: float = _ROLLOUT.upright_tol
@@ -138,11 +143,11 @@ class EnvConfig:
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 bad(f, "must be an integer >= 1", v)
-        for f in ("vel_cutoff_hz", "c_theta", "c_u", "c_omega", "init_alpha", "init_tilt", "success_window"):
+        for f in ("vel_cutoff_hz", "c_theta", "c_u", "c_omega", "c_band", "init_alpha", "init_tilt", "success_window"):
             v = getattr(self, f)
             if not (np.isfinite(v) and v >= 0):
                 bad(f, "must be a finite number >= 0", v)
-        for f in ("theta_limit", "fall_angle", "upright_tol", "omega_ref"):
+        for f in ("theta_limit", "fall_angle", "upright_tol", "omega_ref", "band"):
             v = getattr(self, f)
             if not v > 0:
                 bad(f, "must be > 0 [rad]", v)
@@ -338,8 +343,9 @@ class FurutaEnv:
             obs = feat
 
         e_al = _e_alpha(xs[2])
-        reward = (0.5 * (1.0 - sincos(xs[2])[1]) - c.c_theta * (xs[0] / c.theta_limit) ** 2
-                  - c.c_u * (u / p.V_max) ** 2 - c.c_omega * (xs[3] / c.omega_ref) ** 2)  # fmt: skip
+        reward = ((1.0 - c.c_band) * 0.5 * (1.0 - sincos(xs[2])[1]) + c.c_band * jnp.exp(-((e_al / c.band) ** 2))
+                  - c.c_theta * (xs[0] / c.theta_limit) ** 2 - c.c_u * (u / p.V_max) ** 2
+                  - c.c_omega * (xs[3] / c.omega_ref) ** 2)  # fmt: skip
         terminated = num_bad | state.done | (jnp.abs(xs[0]) > c.theta_limit)
         if c.task == "balance":
             terminated = terminated | (jnp.abs(e_al) > c.fall_angle)
