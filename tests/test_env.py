@@ -169,6 +169,8 @@ def test_config_and_params_errors():
         EnvConfig(task="walk")
     with pytest.raises(ValueError, match="EnvConfig.max_steps"):
         EnvConfig(max_steps=0)
+    with pytest.raises(ValueError, match="EnvConfig.c_band must be in"):
+        EnvConfig(c_band=2.0)
     with pytest.raises(ValueError, match="sensor_noise"):
         FurutaEnv().default_params(noise_std=(1e-3, 1e-3))
     with pytest.raises(ValueError, match="noise_std"):

@@ -147,6 +147,8 @@ class EnvConfig:
             v = getattr(self, f)
             if not (np.isfinite(v) and v >= 0):
                 bad(f, "must be a finite number >= 0", v)
+        if self.c_band > 1:
+            bad("c_band", "must be in [0, 1]", self.c_band)
         for f in ("theta_limit", "fall_angle", "upright_tol", "omega_ref", "band"):
             v = getattr(self, f)
             if not v > 0:
