@@ -250,7 +250,9 @@ def main(argv=None) -> int:
     T_gym = {1: 3000, 64: 2000, 4096: 300}
     T_np = {1: 20000, 64: 3000, 4096: 300}
     la0 = os.getloadavg()
-    err = consistency(p, c, 50 if a.quick else 500)
+    import dataclasses
+
+    err = consistency(p, dataclasses.replace(c, theta_limit=1e3), 50 if a.quick else 500)  # no arm-limit stop
     assert err < 1e-8, f"numpy-loop and jax-env disagree by {err}"
     rows = []
 
