@@ -244,11 +244,11 @@ def main(argv=None) -> int:
     c = EnvConfig()
     env = FurutaEnv(c)
     params = env.default_params(plant=p)
-    sizes = (1, 64, 4096)
+    sizes = (1, 128) if a.quick else (1, 64, 4096)  # quick: fewer compilations (128 still splits over devices)
     scale = 0.002 if a.quick else 1.0
-    T_jax = {1: 20000, 64: 20000, 4096: 2000}
-    T_gym = {1: 3000, 64: 2000, 4096: 300}
-    T_np = {1: 20000, 64: 3000, 4096: 300}
+    T_jax = {1: 20000, 64: 20000, 128: 20000, 4096: 2000}
+    T_gym = {1: 3000, 64: 2000, 128: 2000, 4096: 300}
+    T_np = {1: 20000, 64: 3000, 128: 3000, 4096: 300}
     la0 = os.getloadavg()
     import dataclasses
 
@@ -298,8 +298,8 @@ def main(argv=None) -> int:
         lines.append(f"| {r['engine']} | {r['envs']} | {r['steps_per_s']:,.0f} | {cpu} | {r['steps_per_s'] / base:,.1f}x |")
     lines += ["", f"numpy-loop vs jax-env (float64), 500 steps of a bang-bang input: max state difference {err:.1e}.",
               f"Target: >= 20 M env-steps/s for the JAX env at 4096 envs: "
-              f"{jx[4096]['steps_per_s'] / 1e6:.1f} M (wall), "
-              f"{(jx[4096]['steps_per_s_cpu'] or 0) / 1e6:.1f} M (cpu)."]  # fmt: skip
+              f"{jx[sizes[-1]]['steps_per_s'] / 1e6:.1f} M (wall), "
+              f"{(jx[sizes[-1]]['steps_per_s_cpu'] or 0) / 1e6:.1f} M (cpu) at {sizes[-1]} envs."]  # fmt: skip
     text = "\n".join(lines) + "\n"
     a.out.mkdir(parents=True, exist_ok=True)
     import json

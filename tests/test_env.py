@@ -185,11 +185,15 @@ def test_policy_controller_sees_what_the_env_shows(rotpen):
     pol = init_mlp(jax.random.key(3), cfg.obs, (8,), v_scale=10.0, dtype=jnp.float64, out_scale=3.0)
     x0 = jnp.array([0.0, 0.0, 0.4, 0.0])
     obs, st = env.reset_to(jax.random.key(0), params, x0)
-    us = []
-    for k in range(cfg.max_steps):
+
+    def body(c, k):
+        obs, st = c
         u = mlp_apply(pol, obs, cfg.obs)
-        us.append(float(u))
-        obs, st, *_ = env.step(jax.random.key(k), st, u, params)
+        obs, st, *_ = env.step(jax.random.key(0), st, u, params)
+        return (obs, st), u
+
+    (obs, st), us = jax.jit(lambda c: jax.lax.scan(body, c, jnp.arange(cfg.max_steps)))((obs, st))
+    us = np.asarray(us)
     loop = policy_closed_loop(pol, cfg)
     rc = ripjax.RolloutConfig(duration=cfg.duration, dt=cfg.dt, ctrl_every=cfg.ctrl_every, save_every=1)
     res = ripjax.rollout(rotpen, loop.controller, loop.gains, x0, rc, sensor=loop.sensor)

@@ -25,7 +25,7 @@ def test_bench_env_quick(tmp_path):
     assert _load("bench_env").main(["--quick", "--out", str(tmp_path)]) == 0
     res = json.loads((tmp_path / "bench_env.json").read_text())
     engines = {(r["engine"], r["envs"]) for r in res["rows"]}
-    assert {("jax-env", 4096), ("gym-vector", 4096), ("numpy-loop", 1), ("gym-single", 1)} <= engines
+    assert {("jax-env", 128), ("gym-vector", 128), ("numpy-loop", 1), ("numpy-loop", 128), ("gym-single", 1)} <= engines
     assert res["consistency_max_abs_state_diff"] < 1e-8
     assert all(r["steps_per_s"] > 0 for r in res["rows"])
 
