@@ -51,6 +51,7 @@ import ripjax  # noqa: E402
 from ripjax.closed_loop import build  # noqa: E402
 from ripjax.distributions import DistSpec, dist_preset  # noqa: E402
 from ripjax.env import EnvConfig, FurutaEnv, policy_closed_loop, randomizer, sweep_policy  # noqa: E402
+from ripjax.env.policy import save_policy  # noqa: E402
 from ripjax.env.train import train_es  # noqa: E402
 from ripjax.sweep import run_sweep, wilson  # noqa: E402
 
@@ -96,8 +97,7 @@ def main(argv=None) -> int:
     tr = train_es(env, params, generations=gens, popsize=popsize, episodes=episodes, hidden=hidden, lr=a.lr,
                   seed=a.seed, randomize=spec, chunk=20, progress_fn=progress)  # fmt: skip
     pol = tr.params
-    np.savez(out / f"{name}_policy.npz", **{f"W{i}": np.asarray(W) for i, (W, _) in enumerate(pol["layers"])},
-             **{f"b{i}": np.asarray(b) for i, (_, b) in enumerate(pol["layers"])}, v_scale=np.asarray(pol["v_scale"]))  # fmt: skip
+    save_policy(out / f"{name}_policy.npz", pol)
 
     # 2. simulate on the nominal plant, next to energy+lqg
     dur = 0.1 if q else 5.0

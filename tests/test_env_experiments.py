@@ -37,4 +37,7 @@ def test_rl_es_swingup_quick(tmp_path):
     assert set(res["sweep"]) >= {"ES policy", "energy+lqg"}
     assert res["sweep"]["ES policy"]["accepted"] == res["sweep"]["n"]
     assert (tmp_path / "rl_es_swingup_swingup.png").stat().st_size > 0
-    assert (tmp_path / "rl_es_swingup_policy.npz").exists()
+    from ripjax.env.policy import load_policy
+
+    pol = load_policy(tmp_path / "rl_es_swingup_policy.npz")
+    assert [W.shape for W, _ in pol["layers"]] == [(6, 16), (16, 16), (16, 1)]

@@ -31,7 +31,8 @@ from ..fastmath import sincos
 from ..sensors import Sensor
 from .core import EnvConfig, obs_size
 
-__all__ = ["init_mlp", "mlp_apply", "obs_scale", "policy_controller", "policy_closed_loop", "sweep_policy", "count_params"]
+__all__ = ["init_mlp", "mlp_apply", "obs_scale", "policy_controller", "policy_closed_loop", "sweep_policy", "count_params",
+           "save_policy", "load_policy"]
 
 
 def obs_scale(kind: str) -> np.ndarray:
@@ -49,6 +50,23 @@ def init_mlp(key, obs_kind: str, hidden=(32, 32), v_scale: float = 10.0, dtype=j
         std = math.sqrt(2.0 / (a + b)) * (out_scale if i == len(sizes) - 2 else 1.0)
         layers.append((std * jax.random.normal(k, (a, b), dtype), jnp.zeros((b,), dtype)))
     return {"layers": layers, "v_scale": jnp.asarray(v_scale, dtype)}
+
+
+def save_policy(path, params) -> None:
+    """Write an MLP policy's parameters to ``path`` (``.npz``: ``W0, b0, W1, ..., v_scale``)."""
+    arrays = {f"W{i}": np.asarray(W) for i, (W, _) in enumerate(params["layers"])}
+    arrays |= {f"b{i}": np.asarray(b) for i, (_, b) in enumerate(params["layers"])}
+    np.savez(path, v_scale=np.asarray(params["v_scale"]), **arrays)
+
+
+def load_policy(path, dtype=jnp.float32):
+    """An MLP policy written by :func:`save_policy` (e.g. ``docs/results/rl_es_swingup_policy.npz``)."""
+    with np.load(path) as z:
+        n = sum(1 for k in z.files if k.startswith("W"))
+        if n == 0 or "v_scale" not in z.files or any(f"b{i}" not in z.files for i in range(n)):
+            raise ValueError(f"{path}: not a policy file (expected W0, b0, ..., v_scale)")
+        layers = [(jnp.asarray(z[f"W{i}"], dtype), jnp.asarray(z[f"b{i}"], dtype)) for i in range(n)]
+        return {"layers": layers, "v_scale": jnp.asarray(z["v_scale"], dtype)}
 
 
 def count_params(params) -> int:
