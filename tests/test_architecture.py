@@ -24,12 +24,13 @@ PACKAGES = ("ripjax", "tuning")
 LAYERS = [
     ("ripjax.params", "ripjax.fastmath", "ripjax.sensors", "ripjax.viz", "ripjax.data"),
     ("ripjax.dynamics", "ripjax.reference", "ripjax.distributions"),
-    ("ripjax.integrate", "ripjax.linear"),
+    ("ripjax.integrate", "ripjax.linear", "ripjax.riccati"),
     ("ripjax.controllers",),
     ("ripjax.engine",),
     ("ripjax.batch", "ripjax.closed_loop"),
     ("ripjax.parallel", "ripjax"),
-    ("ripjax.sweep", "tuning", "ripjax.identify"),
+    ("ripjax.sweep", "tuning", "ripjax.identify", "ripjax.export"),
+    ("ripjax.env",),
     ("ripjax.cli",),
 ]
 # Known violations, each to be fixed where its module is owned; the test fails when one is
@@ -153,7 +154,7 @@ def _entry(module: str):
 
 def test_every_import_goes_down_the_layers():
     graph = import_graph(_modules())
-    assert _entry("ripjax.cli.tune") == (8, "ripjax.cli") and _entry("ripjax.linear") == (2, "ripjax.linear")
+    assert _entry("ripjax.cli.tune") == (len(LAYERS) - 1, "ripjax.cli") and _entry("ripjax.linear") == (2, "ripjax.linear")
     bad = []
     for a, deps in sorted(graph.items()):
         for b in sorted(deps):

@@ -76,7 +76,7 @@ import numpy as np
 from ..fastmath import sincos
 from ..integrate import rk4_step
 from ..params import PlantParams, preset
-from ..rollout import RolloutConfig
+from ..engine import RolloutConfig
 from ..sensors import QUBE2_COUNTS, Sensor, measure
 
 __all__ = ["EnvConfig", "EnvParams", "EnvState", "FurutaEnv", "TASKS", "OBS_KINDS", "obs_size"]
