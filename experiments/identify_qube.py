@@ -13,7 +13,8 @@
 
 Fitted fields: :data:`FIELDS` (geometry and masses are the courseware's; the motor's
 ``k_t`` stands for the whole gain ``K_u / J``). Outputs: ``docs/results/identify_qube.{json,md}``
-and ``identify_qube2_heldout.png`` (measured against predicted, 100 ms windows).
+and ``identify_qube2_posterior.toml`` (the all-logs fit's uncertainty, a ``[mvnormal]``
+distribution file).
 
 Run: ``python experiments/identify_qube.py`` (a few minutes on 2 cores). ``--quick``
 re-evaluates the committed fits (prediction errors and the closed-loop replay, no
@@ -39,12 +40,14 @@ import ripjax  # noqa: E402
 from ripjax.data import load_qube1_balance, load_qube2_swingup, shared_realdata_dir  # noqa: E402
 from ripjax.identify import identify  # noqa: E402
 from ripjax.identify.replay import closed_loop_replay, pd_outputs  # noqa: E402
+from ripjax.identify.report import posterior_toml  # noqa: E402
 from ripjax.identify.segments import sample_time  # noqa: E402
 from ripjax.identify.validate import prediction_errors, summarize_errors  # noqa: E402
 from ripjax.params import params_from_dict, params_to_dict  # noqa: E402
 from _results import OUT, write_results  # noqa: E402
 
 FIELDS = ("J_p", "b_p", "c_p", "k_t", "b_a", "c_a", "delay")
+POSTERIOR = OUT / "identify_qube2_posterior.toml"  # the all-logs fit's uncertainty (experiments/identify_robust.py)
 START = "qube2-courseware"
 
 
@@ -81,6 +84,8 @@ def run_qube2(d: Path) -> dict:
     wall = time.perf_counter() - t0
     out = _fit_summary(full)
     out["wall_s"] = wall
+    out["posterior"] = POSTERIOR.name
+    POSTERIOR.write_text(posterior_toml(full.fit))
     return dict(folds=folds, all_logs=out, start=START)
 
 

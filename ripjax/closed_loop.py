@@ -164,6 +164,9 @@ def default_config(model: PlantParams, name: str, preset_name: str | None = None
         "supervisor": {"alpha_switch": math.pi / 6, "alpha_release": math.pi / 4, "energy_frac": 0.5},
         "sensor": {"noise_std": [0.0, 0.0], "counts_per_rev": 0.0},
     }
+    if preset_name == "qube2":
+        full["energy"].update(mu=3.0 * a_max / e_up, e_ref=1.03 * e_up)
+        full["supervisor"].update(alpha_switch=math.radians(35.0), alpha_release=math.radians(50.0))
     return {t: copy.deepcopy(full[t]) for t in _tables_for(name)}
 
 

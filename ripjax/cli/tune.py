@@ -9,11 +9,11 @@
 
 With no arguments it runs the thesis's protocol: the four PD swing-up gains of
 ``pd+lqr`` over the thesis's bounds, GA with population 30 for 20 generations, IAE of the
-pendulum error over 5 s, nominal plant. The default plant is ``rotpen``, not ripjax's
-global default ``qube2``: with Quanser's published pendulum damping the QUBE-Servo 2
-pendulum cannot be swung up within +-10 V at all (even bang-bang pumping saturates at 0.89
-of the upright energy, ``tests/test_swingup.py``), and no PD gains beat bang-bang, so a
-swing-up tuning problem on qube2 has no solution to find.
+pendulum error over 5 s, nominal plant, on ripjax's default plant ``qube2`` (the
+QUBE-Servo 2 identified from a real rig's logs). With Quanser's published pendulum
+damping (``qube2-courseware``) that pendulum could not be swung up within +-10 V at all,
+and tune used ``rotpen`` instead; the identified rig swings up, so the protocol runs
+where the rest of ripjax does.
 
 :func:`add_parser` registers the subcommand on ``ripjax``'s parser; bad arguments raise
 :class:`ripjax.cli._common.CliError` (exit 2, one line). The tuners are the library package
@@ -33,7 +33,7 @@ from pathlib import Path
 
 from ._common import CliError, add_recording_args, float_in, floats, int_at_least, recording_path, record_source
 
-TUNE_DEFAULT_PRESET = "rotpen"
+TUNE_DEFAULT_PRESET = "qube2"
 _T_IMPORT = time.time()
 
 
@@ -79,12 +79,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``tune`` on ``subparsers`` (from ``ArgumentParser.add_subparsers``)."""
     p = subparsers.add_parser(
         "tune",
-        help="tune closed-loop settings (GA or gradient); no arguments: the thesis's GA protocol on rotpen",
+        help="tune closed-loop settings (GA or gradient); no arguments: the thesis's GA protocol on qube2",
         description=(
             "Tune closed-loop settings with a GA or a gradient tuner. With no arguments: the thesis's protocol "
             "(PD swing-up gains of pd+lqr, thesis bounds, GA population 30 x 20 generations, IAE over 5 s) on "
-            f"the {TUNE_DEFAULT_PRESET} plant: with its published damping the default qube2 pendulum cannot be "
-            "swung up within +-10 V at all, so tune uses rotpen unless --preset/--params says otherwise."
+            f"the {TUNE_DEFAULT_PRESET} plant (the identified QUBE-Servo 2) unless --preset/--params says otherwise."
         ),
     )
     g = p.add_mutually_exclusive_group()
