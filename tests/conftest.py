@@ -13,7 +13,10 @@ def any_preset(request):
 
 @pytest.fixture
 def qube2():
-    return ripjax.preset("qube2")
+    """Quanser's published QUBE-Servo 2 (``qube2-courseware``): the plant the numbers of
+    docs/controllers.md were measured on. The identified default ``qube2`` has its own
+    tests (tests/test_identify.py)."""
+    return ripjax.preset("qube2-courseware")
 
 
 @pytest.fixture

@@ -217,3 +217,25 @@ def test_cli_identify_refusals_are_one_line(synthetic_csvs, tmp_path, capsys, ar
     assert main(["identify", *args, "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip()
     assert words in err and len(err.splitlines()) == 1, err
+
+
+def test_qube2_preset_carries_the_committed_identification():
+    """The default preset's fitted fields are the committed all-logs fit (to its 4 digits)."""
+    from ripjax.params import QUBE2_IDENTIFIED
+
+    fit = json.loads((ROOT / "docs/results/identify_qube.json").read_text())["qube2"]["all_logs"]["values"]
+    assert set(QUBE2_IDENTIFIED) == set(fit)
+    p = ripjax.preset("qube2")
+    for f, v in fit.items():
+        assert getattr(p, f) == float(f"{v:.4g}"), f
+    assert ripjax.preset("qube2-courseware").b_p == 5e-4
+
+
+def test_default_qube2_swings_up_with_energy_lqg_from_rest(capsys):
+    """The thesis's job on the default plant, as the real rig does it: from rest, upright
+    within 2 s at |V| <= 10 V (the command a user types first)."""
+    from ripjax.cli import main
+
+    assert main(["simulate", "--controller", "energy+lqg", "--json"]) == 0
+    m = json.loads(capsys.readouterr().out)["metrics"]
+    assert m["success"] is True and m["swingup_time"] < 2.0 and m["u_max"] <= 10.0

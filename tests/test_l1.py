@@ -81,12 +81,12 @@ def _run(plant, name, conf, preset, bias=0.0):
 
 
 def test_l1_keeps_balance_where_lqg_fails_when_the_input_gain_halves():
-    """qube2 with half the torque constant (omega = 0.5, a matched uncertainty): LQG loses
+    """qube2-courseware with half the torque constant (omega = 0.5, a matched uncertainty): LQG loses
     the pendulum, the piecewise-constant L1 law keeps it (measured IAE 0.36 rad s vs 8.8)."""
-    p = ripjax.preset("qube2")
+    p = ripjax.preset("qube2-courseware")
     weak = p._replace(k_t=p.k_t / 2)
-    lqg = _run(weak, "lqg", {}, "qube2")
-    l1 = _run(weak, "l1-lqg", {"l1": {"law": "pwc"}}, "qube2")
+    lqg = _run(weak, "lqg", {}, "qube2-courseware")
+    l1 = _run(weak, "l1-lqg", {"l1": {"law": "pwc"}}, "qube2-courseware")
     assert not bool(lqg.success)
     assert bool(l1.success) and float(l1.iae_alpha) < 1.0
 
@@ -98,7 +98,7 @@ def test_l1_gradient_law_rescues_rotpen_at_a_third_of_the_input_gain():
     assert bool(_run(weak, "l1-lqg", {}, "rotpen").success)
 
 
-@pytest.mark.parametrize("preset", ["qube2", "rotpen"])
+@pytest.mark.parametrize("preset", ["qube2-courseware", "rotpen"])
 def test_l1_rejects_a_constant_matched_disturbance(preset):
     """A 2 V input offset: LQG balances but the arm drifts; L1 cuts the arm IAE by > 2x."""
     p = ripjax.preset(preset)

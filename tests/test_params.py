@@ -23,8 +23,8 @@ def test_toml_file(tmp_path):
     assert load_params(f) == ripjax.preset("rotpen")
 
 
-def test_qube2_values_are_the_published_ones():
-    p = ripjax.preset("qube2")
+def test_qube2_courseware_values_are_the_published_ones():
+    p = ripjax.preset("qube2-courseware")
     assert (p.R_m, p.k_t, p.k_m, p.K_g, p.m_a, p.l_a, p.m_p, p.l_p, p.V_max) == (
         8.4, 0.042, 0.042, 1.0, 0.095, 0.085, 0.024, 0.129, 10.0
     )

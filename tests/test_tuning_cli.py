@@ -21,7 +21,7 @@ def test_small_run_writes_result_and_resumes(capsys, tmp_path):
     rc, text, err = _run(capsys, "tune", *SMALL, "--seed", "4", "--out", str(out))
     assert rc == 0, err
     res = json.loads((out / "result.json").read_text())
-    assert res["method"] == "ga" and res["preset"] == "rotpen" and res["controller"] == "pd+lqr"
+    assert res["method"] == "ga" and res["preset"] == "qube2" and res["controller"] == "pd+lqr"
     assert res["rollouts"] == 8 + 2 * 7 and res["seed"] == 4
     assert res["timing"]["command_wall_s"] >= res["timing"]["compute_s"] > 0
     assert (out / "checkpoint.npz").exists() and (out / "closed_loop.toml").exists()

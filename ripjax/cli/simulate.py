@@ -72,6 +72,10 @@ def run(args) -> int:
     x0 = floats(args.x0, 4, "--x0") if args.x0 else x0_default
     try:
         kw = dict(duration=args.duration, dt=args.dt, save_every=1)
+        if cl is None:
+            # an open-loop input is sampled at the plant step, or at the plant's input delay
+            # where that is longer (a rig's delay is one sample of its own loop)
+            kw["ctrl_every"] = max(1, int(np.ceil(float(p.delay) / args.dt - 1e-9)))
         cfg = RolloutConfig(**kw) if cl is None else cl.rollout_config(**kw)
     except ValueError as e:
         raise CliError(str(e)) from None

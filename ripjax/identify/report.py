@@ -32,15 +32,22 @@ __all__ = ["posterior_toml", "report_dict", "report_markdown", "prediction_windo
 
 def posterior_toml(res) -> str:
     """The fit's covariance as a ``[mvnormal]`` table: log fields in ``ln value``, linear
-    fields in their own units."""
+    fields in their own units. Fields that ended on a bound are left out (held at their
+    fitted value by the parameter file): a normal around a constraint would put half its
+    draws outside it; the others keep their marginal distribution."""
     sp = res.space
+    keep = [i for i, f in enumerate(sp.fields) if not res.at_bound()[f]]
     d = np.array([1.0 if s == "log" else u for s, u in zip(sp.scale, sp.unit)])
     mean = [float(res.z[i]) if s == "log" else float(res.z[i] * u) for i, (s, u) in enumerate(zip(sp.scale, sp.unit))]
     cov = res.cov_z * np.outer(d, d)
-    cov = 0.5 * (cov + cov.T) + 1e-30 * np.eye(len(mean))
+    cov = 0.5 * (cov + cov.T)
+    cov = cov[np.ix_(keep, keep)] + 1e-30 * np.eye(len(keep))
+    held = [f for i, f in enumerate(sp.fields) if i not in keep]
     head = ("# The uncertainty that the identification leaves (ripjax identify): a joint normal\n"
-            "# over the fitted fields; log fields are log-normal. Use with `ripjax sweep --dist`.\n\n")
-    return head + mvnormal_toml(sp.fields, [s == "log" for s in sp.scale], mean, cov)
+            "# over the fitted fields; log fields are log-normal. Use with `ripjax sweep --dist`.\n"
+            + (f"# Held at their fitted values (on a bound): {', '.join(held)}.\n" if held else "") + "\n")
+    return head + mvnormal_toml([sp.fields[i] for i in keep], [sp.scale[i] == "log" for i in keep],
+                                [mean[i] for i in keep], cov)
 
 
 def report_dict(ident, *, command: str = "", seconds_total: float | None = None) -> dict:
