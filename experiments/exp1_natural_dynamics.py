@@ -32,7 +32,7 @@ import numpy as np
 
 import ripjax
 from ripjax.controllers.open_loop import open_loop
-from ripjax.engine import RolloutConfig, rollout
+from ripjax.engine import RolloutConfig, delay_ctrl_every, rollout
 from ripjax.viz import as_trajectory, energy, upright_energy, wrap
 from ripjax.viz import figures as F
 from _results import OUT, write_results  # experiments/_results.py
@@ -54,7 +54,7 @@ STYLES = {
 
 
 def simulate(p, duration: float, kind: str, signal: str, gains: dict):
-    cfg = RolloutConfig(duration=duration, dt=1e-3, input=kind, save_every=1)
+    cfg = RolloutConfig(duration=duration, dt=1e-3, input=kind, save_every=1, ctrl_every=delay_ctrl_every(p, 1e-3))
     res = rollout(p, open_loop(signal), gains, jnp.asarray(X0, jnp.float64), cfg)
     tr = as_trajectory(res)
     # append the final state so t spans [0, T]

@@ -367,6 +367,13 @@ def _simulate(
     return RolloutResult(metrics=metrics, x_final=state_from_tuple(carry.xs), trajectory=traj)
 
 
+def delay_ctrl_every(params: PlantParams, dt: float) -> int:
+    """Plant steps per controller sample for an input that has no sample time of its own
+    (an open-loop signal): one, or as many as the plant's input delay spans (the delay is
+    one sample of the rig's own loop; the rollout represents delays up to one sample)."""
+    return max(1, int(np.ceil(float(np.max(np.asarray(params.delay))) / dt - 1e-9)))
+
+
 def check_delay(params: PlantParams, cfg: RolloutConfig) -> None:
     """Refuse a plant input delay longer than the controller sample (the rollout holds one
     previous command, not a queue of them). Skipped for traced parameters."""

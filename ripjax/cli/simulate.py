@@ -44,7 +44,7 @@ def run(args) -> int:
 
     from ..closed_loop import config_to_toml, default_config, parse_name
     from ..controllers.open_loop import parse_input_spec
-    from ..engine import RolloutConfig, rollout
+    from ..engine import RolloutConfig, delay_ctrl_every, rollout
 
     p = plant(args)
     if args.print_config:
@@ -75,7 +75,7 @@ def run(args) -> int:
         if cl is None:
             # an open-loop input is sampled at the plant step, or at the plant's input delay
             # where that is longer (a rig's delay is one sample of its own loop)
-            kw["ctrl_every"] = max(1, int(np.ceil(float(p.delay) / args.dt - 1e-9)))
+            kw["ctrl_every"] = delay_ctrl_every(p, args.dt)
         cfg = RolloutConfig(**kw) if cl is None else cl.rollout_config(**kw)
     except ValueError as e:
         raise CliError(str(e)) from None
