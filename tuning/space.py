@@ -72,6 +72,7 @@ __all__ = [
     "space_to_toml",
     "setting_path",
     "gains_writer",
+    "tuned_config",
 ]
 
 SCALES = ("lin", "log")
@@ -270,6 +271,41 @@ def gains_writer(space: SearchSpace, loop: ClosedLoop) -> Callable[[Any], Any]:
         return g
 
     return write
+
+
+# Vector settings of the configuration, tuned entry by entry as ``table.KEYi`` (``lqr.Q2``:
+# the third diagonal entry of the LQR state weight).
+VECTOR_KEYS = {("lqr", "Q"): 4, ("kalman", "Vd"): 4, ("kalman", "Vn"): 2}
+
+
+def split_vector_key(table: str, key: str) -> tuple[str, int | None]:
+    """``("Q", 2)`` for ``lqr.Q2``; ``(key, None)`` for a scalar setting."""
+    for (t, k), n in VECTOR_KEYS.items():
+        if t == table and key.startswith(k) and key[len(k):].isdigit() and int(key[len(k):]) < n:
+            return k, int(key[len(k):])
+    return key, None
+
+
+def tuned_config(config: dict, values: dict) -> dict:
+    """``config`` (a resolved closed-loop configuration, ``{table: {key: value}}``) with the
+    tuned ``values`` (``{"table.key": value}``, as ``result.json``'s ``best``) written in;
+    vector entries (``lqr.Q2``) replace one entry of their list. Refuses a name that is not a
+    setting of ``config``."""
+    out = {t: dict(v) if isinstance(v, dict) else v for t, v in config.items()}
+    for name, v in values.items():
+        if not isinstance(name, str) or name.count(".") != 1:
+            raise SpaceError(f"tuned setting {name!r}: a setting is named 'table.key'")
+        table, key = name.split(".")
+        base, i = split_vector_key(table, key)
+        if table not in out or base not in out[table]:
+            raise SpaceError(f"tuned setting {name!r} is not a setting of this closed loop (tables: {', '.join(out)})")
+        if i is None:
+            out[table][base] = float(v)
+        else:
+            vec = list(out[table][base])
+            vec[i] = float(v)
+            out[table][base] = vec
+    return out
 
 
 def _copy_dicts(tree):

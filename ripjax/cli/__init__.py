@@ -1,6 +1,6 @@
 """The ``ripjax`` command line.
 
-``ripjax SUBCOMMAND --help`` for each: params, model, simulate, viz, sweep, tune, identify.
+``ripjax SUBCOMMAND --help`` for each: params, model, simulate, viz, sweep, tune, identify, export.
 
 One module per subcommand (``ripjax/cli/params.py``, ``model.py``, ...), each with
 ``add_parser(subparsers)`` and ``run(args) -> int``, importing only :mod:`ripjax.cli._common`
@@ -19,7 +19,7 @@ from ._common import Parser, run_reporting_errors
 
 __all__ = ["main"]
 
-SUBCOMMANDS = ("params", "model", "simulate", "viz", "sweep", "tune", "identify")  # modules here, in ``ripjax --help`` order
+SUBCOMMANDS = ("params", "model", "simulate", "viz", "sweep", "tune", "identify", "export")  # modules here, in ``ripjax --help`` order
 
 
 def _build_parser() -> Parser:

@@ -302,13 +302,14 @@ def _best_rollout(src: Path, result: dict, problem: dict, plant):
     import jax
     import jax.numpy as jnp
 
-    from ..closed_loop import build, load_config
+    from ..closed_loop import build, default_config, load_config
     from ..engine import rollout
 
-    config = load_config(src / "closed_loop.toml") if (src / "closed_loop.toml").is_file() else {}
-    for name, value in dict(result["best"]).items():
-        table, key = name.split(".", 1)
-        config.setdefault(table, {})[key] = float(value)
+    from tuning.space import tuned_config
+
+    config = (load_config(src / "closed_loop.toml") if (src / "closed_loop.toml").is_file()
+              else default_config(plant, result["controller"], result.get("preset")))  # fmt: skip
+    config = tuned_config(config, dict(result["best"]))
     fit = problem.get("fitness") or {}
     dt = float(fit.get("dt", 1e-3))
     duration = float(fit.get("duration", 5.0))

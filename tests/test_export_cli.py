@@ -1,0 +1,120 @@
+"""``ripjax export``: a tune run folder and a loop config TOML -> code that matches the JAX controller."""
+
+import importlib.util
+import json
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+import ripjax
+from ripjax.cli import main
+from ripjax.closed_loop import build, config_to_toml, default_config
+from ripjax.export import record_observations, replay, rig_loop
+
+PRESET = "rotpen"
+
+
+def _run(capsys, *argv):
+    rc = main(list(argv))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+@pytest.fixture(scope="module")
+def plant():
+    return ripjax.preset(PRESET)
+
+
+@pytest.fixture(scope="module")
+def tune_run(tmp_path_factory):
+    """A tiny GA run of the PD swing-up gains of pd+lqr on rotpen."""
+    out = tmp_path_factory.mktemp("tune") / "run"
+    rc = main(["tune", "--pop", "4", "--gens", "1", "--duration", "0.2", "--no-cache", "--seed", "3", "--out", str(out)])
+    assert rc == 0
+    return out
+
+
+def _reference(plant, best, config):
+    """The JAX rig controller of pd+lqr with the tuned gains, built here from the run's
+    values (not through the CLI), and 4 s of its observations from hanging."""
+    cfg = {t: dict(v) for t, v in config.items()}
+    for name, v in best.items():
+        t, k = name.split(".")
+        cfg[t][k] = v
+    loop = rig_loop(build("pd+lqr", plant, cfg, preset_name=PRESET))
+    rec = record_observations(plant, loop, np.array([0.0, 0.0, 0.05, 0.0]),
+                              ripjax.RolloutConfig(duration=4.0, dt=1e-3, ctrl_every=2), key=None)  # fmt: skip
+    return loop, rec, replay(loop.controller, loop.gains, rec, plant.V_max)
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler (cc)")
+def test_export_of_a_tune_run_compiles_and_matches_jax(capsys, tune_run, plant, tmp_path):
+    res = json.loads((tune_run / "result.json").read_text())
+    run = json.loads((tune_run / "run.json").read_text())
+    loop, rec, u_ref = _reference(plant, res["best"], run["problem"]["closed_loop_config"])
+    assert np.ptp(u_ref) > 1.0  # the recording exercises the controller
+    out = tmp_path / "c"
+    rc, text, err = _run(capsys, "export", str(tune_run), "--lang", "c", "--out", str(out), "--name", "furuta",
+                         "--driver")  # fmt: skip
+    assert rc == 0, err
+    assert "pd+lqr" in text
+    # the tuned gains are in the generated code
+    src = (out / "furuta.c").read_text()
+    assert repr(res["best"]["pd.kp_theta"]) in src or f"{res['best']['pd.kp_theta']:.17g}" in src
+    exe = tmp_path / "drv"
+    r = subprocess.run(["cc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-O2", str(out / "furuta.c"),
+                        str(out / "furuta_driver.c"), "-o", str(exe), "-lm"], capture_output=True, text=True)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    obs = tmp_path / "obs.txt"
+    obs.write_text("".join(f"{a!r} {b!r}\n" for a, b in rec["y"].tolist()))
+    subprocess.run([str(exe), str(obs), str(tmp_path / "u.txt")], check=True)
+    u = np.loadtxt(tmp_path / "u.txt")
+    np.testing.assert_allclose(u, u_ref, rtol=1e-9, atol=1e-9)
+
+
+def test_export_of_a_config_toml_to_python_matches_jax(capsys, plant, tmp_path):
+    cfg = default_config(plant, "energy+lqg", PRESET)
+    cfg["energy"]["mu"] *= 0.7
+    cfg["lqr"]["Q"] = [20.0, 0.5, 40.0, 0.1]
+    f = tmp_path / "loop.toml"
+    f.write_text(config_to_toml(cfg))
+    rc, _, err = _run(capsys, "export", str(f), "--controller", "energy+lqg", "--preset", PRESET, "--lang", "python",
+                      "--out", str(tmp_path), "--name", "ctrl_py")  # fmt: skip
+    assert rc == 0, err
+    loop = rig_loop(build("energy+lqg", plant, cfg, preset_name=PRESET))
+    rec = record_observations(plant, loop, np.zeros(4), ripjax.RolloutConfig(duration=3.0, dt=1e-3, ctrl_every=2), key=None)
+    u_ref = replay(loop.controller, loop.gains, rec, plant.V_max)
+    spec = importlib.util.spec_from_file_location("ctrl_py", tmp_path / "ctrl_py.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    s = mod.init()
+    u = np.array([mod.step(s, th, al) for th, al in rec["y"].tolist()])
+    np.testing.assert_allclose(u, u_ref, rtol=1e-9, atol=1e-9)
+
+
+def test_refusals_are_one_line(capsys, tune_run, plant, tmp_path):
+    l1 = tmp_path / "l1.toml"
+    l1.write_text(config_to_toml(default_config(plant, "l1-lqg", PRESET)))
+    bad_json = tmp_path / "badrun"
+    bad_json.mkdir()
+    (bad_json / "run.json").write_text("{not json")
+    (bad_json / "result.json").write_text("{}")
+    cases = [
+        ([str(tmp_path / "nothing"), "--lang", "c"], ["no such file or folder"]),
+        ([str(tmp_path), "--lang", "c"], ["needs run.json", "not a `ripjax tune` output"]),
+        ([str(bad_json), "--lang", "c"], ["not valid JSON"]),
+        ([str(tune_run), "--lang", "rust"], ["--lang", "invalid choice", "'rust'"]),
+        ([str(tune_run), "--lang", "c", "--controller", "lqr"], ["--controller", "tune run folder"]),
+        ([str(l1), "--lang", "c"], ["--controller NAME is required"]),
+        ([str(l1), "--lang", "c", "--controller", "l1-lqg", "--preset", PRESET], ["L1-adaptive"]),
+        ([str(tune_run), "--lang", "c", "--name", "my-ctrl"], ["name must be an identifier"]),
+        ([str(tune_run / "result.json"), "--lang", "c"], ["expected a tune run folder or a loop config .toml"]),
+    ]
+    for argv, words in cases:
+        rc, out, err = _run(capsys, "export", *argv, "--out", str(tmp_path / "o"))
+        assert rc == 2, (argv, err)
+        assert err.startswith("ripjax: error: ") and err.count("\n") == 1, err
+        for w in words:
+            assert w in err, (argv, err)
