@@ -280,9 +280,16 @@ def dlqe(A, G, C, Vd, Vn, *, tol=None, max_iter: int = 64, rtol=None):
     n = A.shape[-1]
     if G.ndim != 2 or G.shape[0] != n or Vd.shape != (G.shape[1], G.shape[1]):
         raise ValueError(f"G must have shape ({n}, r) and Vd (r, r), got G {G.shape}, Vd {Vd.shape}")
+    _check_shapes(A.T, C.T, G @ Vd @ G.T, Vn, "A", "C^T", "G Vd G^T", "Vn")
+    tol = _default_tol(dtype) if tol is None else float(tol)
+    rtol = float(np.sqrt(np.finfo(dtype).eps)) if rtol is None else float(rtol)
+    return _dlqe(A, G, C, Vd, Vn, tol, int(max_iter), rtol)
+
+
+@functools.partial(jax.jit, static_argnums=(5, 6, 7))
+def _dlqe(A, G, C, Vd, Vn, tol, max_iter, rtol):
     W = _sym(G @ Vd @ G.T)
-    _check_shapes(A.T, C.T, W, Vn, "A", "C^T", "G Vd G^T", "Vn")
-    _, P, ok = dlqr(A.T, C.T, W, Vn, tol=tol, max_iter=max_iter, rtol=rtol)
+    _, P, ok = _dlqr(A.T, C.T, W, Vn, tol, max_iter, rtol)
     L = _solve(C @ P @ C.T + Vn, C @ P).T  # P C^T (C P C^T + Vn)^{-1}, both symmetric
     L = jnp.where(jnp.all(jnp.isfinite(L)), L, jnp.zeros_like(L))
     return L, P, ok

@@ -104,9 +104,7 @@ def test_dlqr_matches_python_control_on_random_systems():
         assert rel(P[i][:n, :n], Pc) < 1e-9, i
         np.testing.assert_allclose(P[i][n:, n:], np.eye(6 - n), atol=1e-12)  # the embedding's part
         assert float(jnp.abs(K[i][m:]).max(initial=0.0) + jnp.abs(K[i][:, n:]).max(initial=0.0)) < 1e-12
-    # and one genuinely small shape solved as it is
-    A, B, Q, R = systems[0]
-    assert rel(riccati.dlqr(A, B, Q, R)[0], control.dlqr(A, B, Q, R)[0]) < 1e-9
+    # the unembedded path is checked on the presets' 4-state systems (one compiled program)
 
 
 def test_spectral_radius_matches_eigvals():
@@ -120,20 +118,25 @@ def test_spectral_radius_matches_eigvals():
     assert float(riccati.spectral_radius(jnp.asarray([[0.0, 1.0], [0.0, 0.0]]))) == 0.0  # nilpotent
 
 
+# One compiled program for every vmapped 4-state population of this file (N = 64 members,
+# (A, B, Q, R) all batched): the population test and the population with bad members.
+N_POP = 64
+vdlqr = jax.jit(jax.vmap(riccati.dlqr))
+
+
 def test_vmap_over_population_of_q_matches_loop():
     A, B, C, Q, R, Vd, Vn, g = preset_design("qube2")
     rng = np.random.default_rng(0)
     q0 = np.diag(Q) + np.array([0.0, 0.1, 0.0, 0.1])  # the defaults leave two weights at 0
-    qs = q0 * np.exp(rng.uniform(-1, 1, (4096, 4)))
-    f = jax.jit(jax.vmap(lambda q: riccati.dlqr(A, B, jnp.diag(q), R)))
-    K, P, ok = f(jnp.asarray(qs))
+    qs = q0 * np.exp(rng.uniform(-1, 1, (N_POP, 4)))
+    K, P, ok = vdlqr(*(jnp.asarray(np.broadcast_to(v, (N_POP, *np.shape(v)))) for v in (A, B)),
+                     jnp.asarray(np.stack([np.diag(q) for q in qs])), jnp.asarray(np.broadcast_to(R, (N_POP, 1, 1))))  # fmt: skip
     assert bool(jnp.all(ok))
-    one = jax.jit(lambda q: riccati.dlqr(A, B, jnp.diag(q), R))
-    for i in range(0, 4096, 8):  # every 8th member, one by one
-        Ki, Pi, oki = one(jnp.asarray(qs[i]))
+    for i in range(N_POP):  # every member, one by one (dlqr's own program, as for the presets)
+        Ki, Pi, oki = riccati.dlqr(A, B, np.diag(qs[i]), R)
         np.testing.assert_allclose(K[i], Ki, rtol=1e-12, atol=0)
         np.testing.assert_allclose(P[i], Pi, rtol=1e-12, atol=1e-12 * float(jnp.abs(Pi).max()))
-    for i in (0, 1234, 4095):
+    for i in (0, 17, N_POP - 1):
         assert rel(K[i], control.dlqr(A, B, np.diag(qs[i]), R)[0]) < 1e-9
 
 
@@ -147,8 +150,10 @@ def test_gradient_wrt_log_q_matches_central_differences():
 
     x0 = jnp.log(jnp.asarray([10.0, 0.1, 10.0, 0.1]))
     r0 = jnp.asarray(0.0)
-    gq, gr = jax.jit(jax.grad(f, argnums=(0, 1)))(x0, r0)
-    f = jax.jit(f)
+    f0 = f
+    vg = jax.jit(jax.value_and_grad(f, argnums=(0, 1)))  # one program: the gradient and the differences
+    _, (gq, gr) = vg(x0, r0)
+    f = lambda q, r: vg(q, r)[0]  # noqa: E731
     h = 1e-5
     for i in range(4):
         e = jnp.zeros(4).at[i].set(h)
@@ -157,7 +162,8 @@ def test_gradient_wrt_log_q_matches_central_differences():
     fd_r = (f(x0, r0 + h) - f(x0, r0 - h)) / (2 * h)
     assert float(gr) == pytest.approx(float(fd_r), rel=1e-6)
     # forward mode gives the same derivatives (the rule is a custom_jvp)
-    np.testing.assert_allclose(jax.jacfwd(f)(x0, r0), gq, rtol=1e-10)
+    fwd = jax.jacfwd(f0)
+    np.testing.assert_allclose(fwd(x0, r0), gq, rtol=1e-10)
 
 
 def test_gradient_wrt_a_b_matches_central_differences():
@@ -169,35 +175,45 @@ def test_gradient_wrt_a_b_matches_central_differences():
         K, P, _ = riccati.dlqr(A, B, Q, R)
         return jnp.sum(K**2) + jnp.sum(P)
 
-    gA, gB = jax.jit(jax.grad(f, argnums=(0, 1)))(jnp.asarray(A), jnp.asarray(B))
-    f = jax.jit(f)
+    vg = jax.jit(jax.value_and_grad(f, argnums=(0, 1)))
+    _, (gA, gB) = vg(jnp.asarray(A), jnp.asarray(B))
+    f = lambda a, b: vg(a, b)[0]  # noqa: E731
     h = 1e-6
     fd = (f(A + h * dA, B + h * dB) - f(A - h * dA, B - h * dB)) / (2 * h)
     assert float(jnp.sum(gA * dA) + jnp.sum(gB * dB)) == pytest.approx(float(fd), rel=1e-6)
 
 
 def test_unstabilizable_and_undetectable_are_flagged_without_nan():
+    # 4-state systems throughout: the compiled programs of the presets' designs are reused
     R = np.eye(1)
+    b0 = np.array([[0.0], [1.0], [1.0], [1.0]])
     # mode 1.2 is not reachable from B: no stabilizing gain exists
-    K, P, ok = riccati.dlqr(np.diag([1.2, 0.5]), np.array([[0.0], [1.0]]), np.eye(2), R)
+    K, P, ok = riccati.dlqr(np.diag([1.2, 0.5, 0.4, 0.3]), b0, np.eye(4), R)
     assert not bool(ok)
     assert np.all(np.isfinite(K)) and np.all(np.isfinite(P))
     # a mode on the unit circle that Q does not see: the limit leaves it at |z| = 1
-    K, P, ok = riccati.dlqr(np.diag([1.0, 0.5]), np.array([[1.0], [1.0]]), np.diag([0.0, 1.0]), R)
+    K, P, ok = riccati.dlqr(np.diag([1.0, 0.5, 0.4, 0.3]), np.ones((4, 1)), np.diag([0.0, 1.0, 1.0, 1.0]), R)
     assert not bool(ok)
     assert np.all(np.isfinite(K)) and np.all(np.isfinite(P))
-    # a population with bad members: the good ones are unaffected, nothing is NaN
-    As = jnp.stack([jnp.diag(jnp.asarray([1.2, 0.5])), jnp.asarray([[1.1, 0.1], [0.0, 0.5]])])
-    K, P, ok = jax.vmap(lambda a: riccati.dlqr(a, np.array([[0.0], [1.0]]), np.eye(2), R))(As)
-    assert ok.tolist() == [False, True]
+    # a population with bad members (the first two): the good ones are unaffected, nothing is NaN
+    rng = np.random.default_rng(3)
+    As = np.stack([np.diag([1.2, 0.5, 0.4, 0.3]), np.diag([1.5, 0.9, 0.2, 0.1])]
+                  + [np.diag(rng.uniform(0.3, 1.2, 4)) + np.tril(0.1 * rng.standard_normal((4, 4)), -1)
+                     for _ in range(N_POP - 2)])  # fmt: skip
+    Bs, Qs, Rs = (np.broadcast_to(v, (N_POP, *v.shape)) for v in (b0, np.eye(4), R))
+    K, P, ok = vdlqr(jnp.asarray(As), jnp.asarray(Bs), jnp.asarray(Qs), jnp.asarray(Rs))
+    assert not bool(ok[0]) and not bool(ok[1])
+    good = [i for i in range(2, N_POP) if abs(As[i, 0, 0]) < 1]  # state 0 is unreachable: stable there or bad
+    assert bool(jnp.all(ok[jnp.asarray(good)])) and not bool(jnp.any(ok[jnp.asarray([i for i in range(N_POP) if i not in good])]))
     assert bool(jnp.all(jnp.isfinite(K)))
-    np.testing.assert_allclose(K[1], control.dlqr(np.asarray(As[1]), np.array([[0.0], [1.0]]), np.eye(2), R)[0],
-                               rtol=1e-9)  # fmt: skip
+    for i in good[:3]:
+        np.testing.assert_allclose(K[i], control.dlqr(As[i], b0, np.eye(4), R)[0], rtol=1e-9)
     # and its gradient is finite for every member (a tuner can mask the bad ones)
-    gr = jax.grad(lambda a: jnp.sum(jax.vmap(lambda m: riccati.dlqr(m, np.array([[0.0], [1.0]]), np.eye(2), R)[0])(a)))(As)
+    gr = jax.grad(lambda a: jnp.sum(jax.vmap(lambda m: riccati.dlqr(m, b0, np.eye(4), R)[0])(a)))(jnp.asarray(As[:4]))
     assert bool(jnp.all(jnp.isfinite(gr)))
-    # a non-detectable Kalman pair (C does not see an unstable mode, no process noise on it is irrelevant)
-    L, P, ok = riccati.dlqe(np.diag([1.2, 0.5]), np.eye(2), np.array([[0.0, 1.0]]), np.eye(2), np.eye(1))
+    # a non-detectable Kalman pair (C does not see the unstable mode), in the presets' shapes
+    C = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+    L, P, ok = riccati.dlqe(np.diag([1.2, 0.5, 0.4, 0.3]), np.eye(4), C, np.eye(4), np.eye(2))
     assert not bool(ok) and np.all(np.isfinite(L))
     # too few doubling steps: not converged, flagged
     A, B, C, Q, R2, Vd, Vn, g = preset_design("qube2")

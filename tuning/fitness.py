@@ -59,7 +59,7 @@ from ripjax.closed_loop import ClosedLoop
 from ripjax.params import OPTIONAL, PlantParams
 from ripjax.engine import Metrics, simulate
 
-from .space import SearchSpace, check_space, gains_writer
+from .space import SearchSpace, check_space, design_writer
 
 __all__ = ["FitnessConfig", "FitnessError", "Problem", "METRIC_NAMES", "DEFAULT_PERTURB"]
 
@@ -278,7 +278,7 @@ class Problem:
         self.plants = jax.tree_util.tree_map(lambda v: jnp.asarray(v, self.dtype), plants)
         self.x0s = jnp.asarray(x0s, self.dtype)
         self.sensor = loop.sensor
-        self._write = gains_writer(space, loop._replace(gains=_cast_floats(loop.gains, self.dtype)))
+        self._write = design_writer(space, loop._replace(gains=_cast_floats(loop.gains, self.dtype)), plant)
         self.devices = list(jax.local_devices() if devices is None else devices)
         self.shard_min = int(shard_min)
         self.preset_name = preset_name
@@ -320,10 +320,15 @@ class Problem:
 
     def gains(self, z):
         """Gains pytree of one normalized candidate ``z`` (dim,)."""
+        return self.gains_ok(z)[0]
+
+    def gains_ok(self, z):
+        """``(gains, ok)`` of one candidate: ``ok`` False where an LQR/Kalman design failed."""
         return self._write(self.space.to_physical(jnp.asarray(z, self.dtype)))
 
-    def _one(self, z, plant, x0):
-        return simulate(self.rollout_cfg, self.controller, plant, self.gains(z), x0, None, self.sensor).metrics
+    def _one(self, gains, ok, plant, x0):
+        m = simulate(self.rollout_cfg, self.controller, plant, gains, x0, None, self.sensor).metrics
+        return m._replace(success=m.success & ok, diverged=m.diverged | ~ok)  # a failed design: failed, diverged
 
     def cost_of(self, m: Metrics):
         """Per-rollout cost ``J`` of metrics ``m`` (any shape; see the module docstring)."""
@@ -346,27 +351,29 @@ class Problem:
         z = jnp.asarray(z, self.dtype)
         n, m = z.shape[0], self.m
         b = n * m
-        zf = jnp.repeat(z, m, axis=0)
+        gains, ok = jax.vmap(self.gains_ok)(z)  # one design per candidate, shared by its M scenarios
+        cidx = np.repeat(np.arange(n), m)
+        gf = jax.tree_util.tree_map(lambda a: a[cidx], (gains, ok))
         sidx = np.tile(np.arange(m), n)
         plants = jax.tree_util.tree_map(lambda a: a[sidx], self.plants)
         x0s = self.x0s[sidx]
-        out = self._run_flat(zf, plants, x0s, b)
+        out = self._run_flat(gf, plants, x0s, b)
         return jax.tree_util.tree_map(lambda v: v.reshape((n, m)), out)
 
-    def _run_flat(self, zf, plants, x0s, b: int):
-        run = jax.vmap(self._one)
+    def _run_flat(self, gf, plants, x0s, b: int):
+        run = jax.vmap(lambda g, p, x: self._one(g[0], g[1], p, x))
         nd = len(self.devices)
         if nd == 1 or b < self.shard_min:
-            return run(zf, plants, x0s)
+            return run(gf, plants, x0s)
         bp = -(-b // nd) * nd
         if bp != b:
             idx = np.minimum(np.arange(bp), b - 1)
-            zf, x0s = zf[idx], x0s[idx]
+            gf, x0s = jax.tree_util.tree_map(lambda a: a[idx], gf), x0s[idx]
             plants = jax.tree_util.tree_map(lambda a: a[idx], plants)
         mesh = _mesh(tuple(self.devices))
         spec = PartitionSpec(_AXIS)
         out = jax.shard_map(run, mesh=mesh, in_specs=(spec, spec, spec), out_specs=spec, check_vma=False)(
-            zf, plants, x0s
+            gf, plants, x0s
         )
         return jax.tree_util.tree_map(lambda v: v[:b], out) if bp != b else out
 

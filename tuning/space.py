@@ -177,13 +177,13 @@ class SearchSpace:
 # Tables whose numeric keys are gains leaves (written inside jit) and where they live.
 _SWINGUP_TABLES = ("pd", "ebpd", "energy")
 _REFUSED = {
-    "lqr": "LQR weights go through a Riccati solve outside jit",
-    "kalman": "Kalman weights go through a Riccati solve outside jit",
     "timing": "the controller sample time changes the compiled rollout",
     "sensor": "sensor settings change the compiled rollout",
 }
 _REFUSED_KEYS = {("l1", "Q"): "the L1 Lyapunov weight goes through a solve outside jit",
-                 ("l1", "law"): "the L1 adaptation law is a choice, not a number"}  # fmt: skip
+                 ("l1", "law"): "the L1 adaptation law is a choice, not a number",
+                 ("lqr", "discrete"): "the design method is a choice, not a number"}  # fmt: skip
+RICCATI = "@riccati"  # first element of the path of an LQR/Kalman weight (solved inside jit)
 
 
 def setting_path(name: str, controller: str) -> tuple[str, ...]:
@@ -207,13 +207,21 @@ def setting_path(name: str, controller: str) -> tuple[str, ...]:
         raise SpaceError(f"{where} is not a setting of controller {controller!r}: no table [{table}] "
                          f"(its tables: {', '.join(tables)})")  # fmt: skip
     keys = config[table]
-    if key not in keys:
+    base, i = split_vector_key(table, key)
+    if base not in keys:
         raise SpaceError(f"{where} is not a setting: [{table}] has {', '.join(keys)}")
     if table in _REFUSED:
         raise SpaceError(f"{where} cannot be tuned inside jit: {_REFUSED[table]}")
     if (table, key) in _REFUSED_KEYS:
         raise SpaceError(f"{where} cannot be tuned inside jit: {_REFUSED_KEYS[(table, key)]}")
+    if (table, base) in VECTOR_KEYS and i is None:
+        n = VECTOR_KEYS[(table, base)]
+        raise SpaceError(f"{where} is a vector: tune its diagonal entries {table}.{base}0 .. {table}.{base}{n - 1}")
     both = sw is not None and st is not None
+    if table in ("lqr", "kalman"):
+        if table == "lqr" and st == "l1-lqg":
+            raise SpaceError(f"{where} cannot be tuned inside jit: the L1 design's Lyapunov solve depends on the LQR gain")
+        return (RICCATI, table, base, -1 if i is None else i)
     if table in _SWINGUP_TABLES:
         return ("swing", key) if both else (key,)
     if table == "supervisor":
@@ -242,33 +250,97 @@ def check_space(space: SearchSpace, controller: str, model: PlantParams | None =
     base = default_config(model, controller, preset_name)
     for s in space.settings:
         setting_path(s.name, controller)
+        key, i = split_vector_key(s.table, s.key)
         for bound in ("low", "high"):
+            v = float(getattr(s, bound))
+            if i is not None:
+                v = [*base[s.table][key][:i], v, *base[s.table][key][i + 1:]]
             try:
-                merge_config(base, {s.table: {s.key: float(getattr(s, bound))}}, source="search space")
+                merge_config(base, {s.table: {key: v}}, source="search space")
             except ConfigError as e:
                 raise SpaceError(f"setting {s.name!r}: {bound} = {getattr(s, bound)} is not allowed ({e})") from None
 
 
-def gains_writer(space: SearchSpace, loop: ClosedLoop) -> Callable[[Any], Any]:
+def gains_writer(space: SearchSpace, loop: ClosedLoop, model: PlantParams | None = None) -> Callable[[Any], Any]:
     """``values (dim,) -> gains``: the loop's gains with the space's settings replaced.
 
     Traceable (use under ``vmap``); the other leaves are the loop's own (shared). Extra
     settings that a controller derives from a tuned one are *not* re-derived (e.g. the
     supervisor's ``alpha_release`` stays as configured when ``alpha_switch`` is tuned):
-    tune both when they must move together.
+    tune both when they must move together. LQR and Kalman weights are re-designed inside
+    the trace (see :func:`design_writer`, which also returns the design's ``ok`` flag).
     """
+    write = design_writer(space, loop, model)
+    return lambda values: write(values)[0]
+
+
+def design_writer(space: SearchSpace, loop: ClosedLoop, model: PlantParams | None = None):
+    r"""``values (dim,) -> (gains, ok)``: as :func:`gains_writer`, and where the space holds
+    LQR weights (``lqr.Q0`` .. ``lqr.Q3``, ``lqr.R``: :math:`Q = \mathrm{diag}(Q_0..Q_3)`,
+    :math:`R`) or Kalman weights (``kalman.Vd0`` .. ``Vd3``, ``kalman.Vn0``, ``Vn1``), the
+    gains ``K = dlqr(A_d, B_d, Q, R)`` and ``L = dlqe(A_d, I, C, V_d, V_n)`` solved per call
+    with :mod:`ripjax.riccati` (in float64, then cast to the gains' dtype) on the ZOH model
+    ``(A_d, B_d)`` of ``model`` (the loop's nominal plant; required then) at the loop's
+    ``ctrl_dt``. ``ok`` is False when a design fails (not stabilizable / detectable, not
+    converged); the fitness scores such a candidate as failed and diverged. The untuned
+    entries keep the loop's configured values. Only the discrete design
+    (``lqr.discrete = true``) is re-designed inside jit.
+    """
+    from ripjax import riccati
+
     paths = [setting_path(s.name, loop.name) for s in space.settings]
     base = loop.gains
+    ric = [i for i, p in enumerate(paths) if p[0] == RICCATI]
+    plain = [i for i, p in enumerate(paths) if p[0] != RICCATI]
+    if ric:
+        if model is None:
+            raise SpaceError(f"setting {space.names[ric[0]]!r}: LQR/Kalman weights need the loop's nominal model")
+        cfg = loop.config
+        if not cfg["lqr"]["discrete"]:
+            raise SpaceError(f"setting {space.names[ric[0]]!r}: LQR weights are tuned on the discrete design only "
+                             "(lqr.discrete = true)")  # fmt: skip
+        from ripjax.controllers.lqg import lqr_design
+        from ripjax.linear import C_ANGLES
+
+        d = lqr_design(model, np.diag(cfg["lqr"]["Q"]), [[cfg["lqr"]["R"]]], Ts=loop.ctrl_dt, discrete=True)
+        ad, bd = jnp.asarray(d.Ad, jnp.float64), jnp.asarray(d.Bd, jnp.float64)
+        sw, st = parse_name(loop.name)
+        prefix = (("stab",) if sw is not None else ()) + (("lqg",) if st == "l1-lqg" else ())
+        tables = {paths[i][1] for i in ric}
+        w0 = {"Q": cfg["lqr"]["Q"], "R": [cfg["lqr"]["R"]]}
+        if "kalman" in cfg:
+            w0.update(Vd=cfg["kalman"]["Vd"], Vn=cfg["kalman"]["Vn"])
 
     def write(values):
         g = _copy_dicts(base)
-        for i, path in enumerate(paths):
+        for i in plain:
+            path = paths[i]
             node = g
             for k in path[:-1]:
                 node = node[k]
             old = node[path[-1]]
             node[path[-1]] = jnp.asarray(values[i], dtype=jnp.result_type(old, values))
-        return g
+        ok = jnp.asarray(True)
+        if not ric:
+            return g, ok
+        v64 = jnp.asarray(values).astype(jnp.float64)
+        w = {k: jnp.asarray(v, jnp.float64) for k, v in w0.items()}
+        for i in ric:
+            _, _, key, j = paths[i]
+            w[key] = w[key].at[max(j, 0)].set(v64[i])
+        node = g
+        for k in prefix:
+            node = node[k]
+        if "lqr" in tables:
+            K, _, ok_k = riccati.dlqr(ad, bd, jnp.diag(w["Q"]), w["R"][None, :])
+            node["K"] = K[0].astype(jnp.result_type(node["K"]))
+            ok = ok & ok_k
+        if "kalman" in tables:
+            L, _, ok_l = riccati.dlqe(ad, jnp.eye(4), jnp.asarray(C_ANGLES, jnp.float64), jnp.diag(w["Vd"]),
+                                      jnp.diag(w["Vn"]))  # fmt: skip
+            node["L"] = L.astype(jnp.result_type(node["L"]))
+            ok = ok & ok_l
+        return g, ok
 
     return write
 
@@ -318,7 +390,16 @@ def _copy_dicts(tree):
 
 _THESIS_PD = (("kp_alpha", 1e-4, 15.0), ("kd_alpha", 1e-4, 15.0), ("kp_theta", 1e-4, 3.0), ("kd_theta", 1e-4, 3.0))
 _WIDE_PD = (("kp_alpha", 1e-4, 30.0), ("kd_alpha", 1e-4, 30.0), ("kp_theta", 1e-2, 1000.0), ("kd_theta", 1e-4, 30.0))
-SPACE_PRESETS = ("thesis", "wide")
+SPACE_PRESETS = ("thesis", "wide", "lqr-robust", "swingup-balance")
+# LQR weights, log scale: the defaults (Q = diag(10, 0, 10, 0), R = 1 or 3) lie inside.
+_LQR_WEIGHTS = (("Q0", 0.1, 1000.0), ("Q1", 1e-3, 100.0), ("Q2", 0.1, 1000.0), ("Q3", 1e-3, 100.0), ("R", 0.01, 100.0))
+THESIS_TILT = math.radians(15.66)  # the thesis's balance disturbance [rad]
+# Fitness defaults that a space preset stands for (the CLI applies them unless given):
+# ``lqr-robust``: balance from the thesis's 15.66 degree tilt for 3 s, 64 plants drawn from
+# the thesis's Table 7.1 mass and length ranges (distribution preset ``thesis``).
+PRESET_FITNESS = {
+    "lqr-robust": {"robust": 64, "dist_preset": "thesis", "duration": 3.0, "x0": (0.0, 0.0, math.pi - THESIS_TILT, 0.0)},
+}
 
 
 def _swing_table(controller: str) -> str:
@@ -329,14 +410,38 @@ def _swing_table(controller: str) -> str:
     return sw
 
 
-def space_preset(name: str, controller: str = "pd+lqr") -> SearchSpace:
-    """A named space (:data:`SPACE_PRESETS`) for the swing-up table of ``controller``."""
+def space_preset(name: str, controller: str = "pd+lqr", model: PlantParams | None = None) -> SearchSpace:
+    """A named space (:data:`SPACE_PRESETS`) for ``controller``.
+
+    ``thesis``, ``wide``: the PD swing-up gains (module docstring). ``lqr-robust``: the LQR
+    weights ``lqr.Q0`` .. ``lqr.Q3`` (1e-1 .. 1e3 on the angles, 1e-3 .. 1e2 on the rates)
+    and ``lqr.R`` (1e-2 .. 1e2), log scale, for a loop with an LQR/LQG stabilizer.
+    ``swingup-balance`` (``energy+lqr`` / ``energy+lqg``): the energy swing-up's ``mu`` and
+    ``a_max`` (0.2 to 5 times their defaults for ``model``, log), ``e_ref`` (0.8 to 1.5
+    ``E_up``), the supervisor's ``alpha_switch`` (0.1 .. 0.6 rad) and ``alpha_release``
+    (0.6 .. 1.5 rad), and the LQR weights as in ``lqr-robust``.
+    """
     if name not in SPACE_PRESETS:
         raise SpaceError(f"unknown space preset {name!r}; choose one of {', '.join(SPACE_PRESETS)}")
-    t = _swing_table(controller)
-    if name == "thesis":
-        return SearchSpace(tuple(Setting(f"{t}.{k}", lo, hi, "lin") for k, lo, hi in _THESIS_PD))
-    return SearchSpace(tuple(Setting(f"{t}.{k}", lo, hi, "log") for k, lo, hi in _WIDE_PD))
+    if name in ("thesis", "wide"):
+        t = _swing_table(controller)
+        if name == "thesis":
+            return SearchSpace(tuple(Setting(f"{t}.{k}", lo, hi, "lin") for k, lo, hi in _THESIS_PD))
+        return SearchSpace(tuple(Setting(f"{t}.{k}", lo, hi, "log") for k, lo, hi in _WIDE_PD))
+    sw, st = parse_name(controller)
+    lqr = tuple(Setting(f"lqr.{k}", lo, hi, "log") for k, lo, hi in _LQR_WEIGHTS)
+    if st not in ("lqr", "lqg"):
+        raise SpaceError(f"space preset {name!r} tunes LQR weights; controller {controller!r} needs an lqr or lqg "
+                         "stabilizer")  # fmt: skip
+    if name == "lqr-robust":
+        return SearchSpace(lqr)
+    if sw != "energy":
+        raise SpaceError(f"space preset {name!r} is for energy+lqr or energy+lqg, got {controller!r}")
+    cfg = default_config(_DUMMY_MODEL if model is None else model, controller)
+    mu, a_max, e_up = cfg["energy"]["mu"], cfg["energy"]["a_max"], cfg["energy"]["e_ref"]
+    return SearchSpace((Setting("energy.mu", 0.2 * mu, 5.0 * mu, "log"), Setting("energy.a_max", 0.2 * a_max, 5.0 * a_max, "log"),
+                        Setting("energy.e_ref", 0.8 * e_up, 1.5 * e_up), Setting("supervisor.alpha_switch", 0.1, 0.6),
+                        Setting("supervisor.alpha_release", 0.6, 1.5), *lqr))  # fmt: skip
 
 
 def space_from_dict(d: dict, *, source: str = "search space") -> SearchSpace:
