@@ -77,7 +77,7 @@ def test_bad_arguments_exit_2_with_one_line(capsys, argv, words):
     [
         ('[pd]\nkp_theta = [3.0, 1.0]\n', ["'pd.kp_theta'", "low < high", "low = 3.0, high = 1.0"]),
         ('[pd]\nkp_gain = [1.0, 2.0]\n', ["'pd.kp_gain' is not a setting", "kp_theta"]),
-        ('[lqr]\nR = [0.1, 10.0, "log"]\n', ["'lqr.R'", "Riccati"]),
+        ('[lqr]\nQ = [0.1, 10.0, "log"]\n', ["'lqr.Q'", "is a vector"]),
         ('[pd]\nkp_theta = [-1.0, 2.0]\n', ["'pd.kp_theta'", "low = -1.0 is not allowed"]),
         ('[pd]\nkp_theta = [1.0, 2.0, "cubic"]\n', ["scale must be one of lin, log"]),
         ('[pd\n', ["not valid TOML"]),

@@ -101,8 +101,11 @@ def test_bad_settings_are_refused_by_name(make, words):
     [
         ("pd.kp_gain", "pd+lqr", ["'pd.kp_gain' is not a setting", "kp_theta"]),
         ("energy.mu", "pd+lqr", ["no table [energy]", "pd+lqr"]),
-        ("lqr.R", "pd+lqr", ["cannot be tuned inside jit", "Riccati"]),
-        ("kalman.Vn", "pd+lqg", ["Riccati"]),
+        ("lqr.Q", "pd+lqr", ["is a vector", "lqr.Q0 .. lqr.Q3"]),
+        ("lqr.Q4", "pd+lqr", ["is not a setting"]),
+        ("kalman.Vn", "pd+lqg", ["is a vector", "kalman.Vn0 .. kalman.Vn1"]),
+        ("lqr.R", "pd+l1-lqg", ["cannot be tuned inside jit", "L1 design"]),
+        ("lqr.discrete", "lqr", ["a choice"]),
         ("timing.ctrl_dt", "pd+lqr", ["compiled rollout"]),
         ("l1.law", "pd+l1-lqg", ["not a number"]),
     ],
@@ -124,3 +127,77 @@ def test_presets_need_a_pd_swingup():
         space_preset("thesis", "energy+lqr")
     with pytest.raises(SpaceError, match="unknown space preset 'matlab'"):
         space_preset("matlab")
+
+
+def test_lqr_and_kalman_weights_are_redesigned_inside_jit_like_build():
+    """A population of LQR/Kalman weights written inside one jitted vmap gives the gains that
+    ``build`` computes with python-control for the same weights (1e-9)."""
+    import jax
+    import jax.numpy as jnp
+
+    from ripjax.closed_loop import build
+    from tuning.space import design_writer
+
+    plant = ripjax.preset("rotpen")
+    loop = build("energy+lqg", plant, preset_name="rotpen")
+    sp = SearchSpace((Setting("lqr.Q0", 0.1, 100.0, "log"), Setting("lqr.R", 0.1, 10.0, "log"),
+                      Setting("kalman.Vd1", 1e-5, 1e-1, "log"), Setting("kalman.Vn0", 1e-8, 1e-4, "log"),
+                      Setting("energy.mu", 1.0, 50.0)))  # fmt: skip
+    check_space(sp, loop.name, plant, "rotpen")
+    vals = np.array([[30.0, 0.5, 1e-2, 1e-7, 7.0], [0.2, 8.0, 2e-5, 3e-5, 20.0], [10.0, 1.0, 1e-3, 1e-6, 5.0]])
+    gains, ok = jax.jit(jax.vmap(design_writer(sp, loop, plant)))(jnp.asarray(vals))
+    assert ok.tolist() == [True, True, True]
+    for i, v in enumerate(vals):
+        cfg = {t: dict(x) for t, x in loop.config.items()}
+        cfg["lqr"]["Q"] = [v[0], *cfg["lqr"]["Q"][1:]]
+        cfg["lqr"]["R"] = v[1]
+        cfg["kalman"]["Vd"] = [cfg["kalman"]["Vd"][0], v[2], *cfg["kalman"]["Vd"][2:]]
+        cfg["kalman"]["Vn"] = [v[3], cfg["kalman"]["Vn"][1]]
+        cfg["energy"]["mu"] = v[4]
+        ref = build("energy+lqg", plant, cfg, preset_name="rotpen").gains
+        np.testing.assert_allclose(gains["stab"]["K"][i], ref["stab"]["K"], rtol=1e-9, atol=0)
+        np.testing.assert_allclose(gains["stab"]["L"][i], ref["stab"]["L"], rtol=1e-9, atol=1e-12)
+        assert float(gains["swing"]["mu"][i]) == v[4]
+        np.testing.assert_array_equal(gains["stab"]["Ad"][i], ref["stab"]["Ad"])
+
+
+def test_a_failed_design_gets_the_failure_penalty():
+    """A candidate whose design is flagged (``ok`` False) is scored as failed and diverged
+    (p_fail + p_div on top), whatever its rollout did; the flag itself is tested in
+    tests/test_riccati.py."""
+    from ripjax.closed_loop import build
+    from tuning.fitness import FitnessConfig, Problem
+
+    plant = ripjax.preset("rotpen")
+    loop = build("lqr", plant, preset_name="rotpen")
+    sp = SearchSpace((Setting("lqr.Q2", 1e-3, 1e3, "log"),))
+    prob = Problem(loop, sp, plant, FitnessConfig(duration=1.5, x0=(0.0, 0.0, np.pi - 0.1, 0.0)), preset_name="rotpen")
+    # the writer with its ok flag replaced: candidate 1 (Q2 > 100) flagged
+    import jax.numpy as jnp
+
+    write = prob._write
+    prob._write = lambda v: (write(v)[0], v[0] < 100.0)
+    met, fit = prob._evaluate(jnp.asarray([[0.5], [0.9]]))
+    assert bool(met.success[0, 0]) and not bool(met.diverged[0, 0])
+    assert not bool(met.success[1, 0]) and bool(met.diverged[1, 0])
+    c = prob.cfg
+    assert float(fit[1]) >= c.p_fail + c.p_div > float(fit[0])
+
+
+def test_lqr_robust_and_swingup_balance_presets_fit_their_loops():
+    plant = ripjax.preset("rotpen")
+    for name, controller in (("lqr-robust", "lqg"), ("lqr-robust", "energy+lqr"), ("swingup-balance", "energy+lqg")):
+        sp = space_preset(name, controller, plant)
+        check_space(sp, controller, plant, "rotpen")
+        loop = build(controller, plant, preset_name="rotpen")
+        # the loop's own defaults lie inside the bounds (the search can find them again)
+        cfg = loop.config
+        for s in sp.settings:
+            key = s.key.rstrip("0123456789")
+            v = cfg[s.table][key]
+            v = v[int(s.key[len(key):])] if isinstance(v, list) else v
+            assert s.low <= v <= s.high or v == 0.0, (s.name, v)
+    with pytest.raises(SpaceError, match="energy"):
+        space_preset("swingup-balance", "pd+lqg", plant)
+    with pytest.raises(SpaceError, match="lqr or lqg"):
+        space_preset("lqr-robust", "l1-lqg", plant)
