@@ -113,3 +113,23 @@ def test_rerun_recording_of_a_tuning_run(capsys, tmp_path):
     assert best, sorted(rec)
     values = np.asarray(rec[best[0]]["Scalars:scalars"]).ravel()
     np.testing.assert_allclose(values, np.asarray(res["history"]["best"], float), rtol=1e-9)
+
+
+def test_cmaes_on_the_lqr_robust_space_runs_and_resumes(capsys, tmp_path):
+    """``--space lqr-robust --method cmaes``: the preset's LQR weights, its robust fitness
+    (M plants of the thesis's mass ranges, from the 15.66 degree tilt) unless overridden."""
+    out = tmp_path / "c"
+    rc, text, err = _run(capsys, "tune", "--controller", "lqg", "--space", "lqr-robust", "--method", "cmaes", "--pop", "4",
+                         "--gens", "2", "--robust", "2", "--duration", "0.3", "--no-cache", "--out", str(out))  # fmt: skip
+    assert rc == 0, err
+    res = json.loads((out / "result.json").read_text())
+    run = json.loads((out / "run.json").read_text())
+    assert res["method"] == "cmaes" and res["settings"] == ["lqr.Q0", "lqr.Q1", "lqr.Q2", "lqr.Q3", "lqr.R"]
+    assert run["problem"]["fitness"]["x0"][2] == pytest.approx(np.pi - np.radians(15.66))
+    assert "m_p" in run["problem"]["fitness"]["scenario_dist"] and res["scenarios"] == 2
+    assert "CMA-ES, population 4 x 2 generations" in text
+    rc, text, err = _run(capsys, "tune", "--resume", str(out), "--json")
+    assert rc == 0, err
+    assert json.loads(text)["history"] == res["history"]
+    rc, _, err = _run(capsys, "tune", "--method", "cmaes", "--pop", "3", "--no-cache")
+    assert rc == 2 and "--pop (the CMA-ES population) must be an integer >= 4" in err

@@ -114,9 +114,66 @@ def test_gradient_tuner_runs_resumes_and_never_reports_worse(problem, tmp_path):
 
 
 def test_bad_driver_arguments(problem):
-    with pytest.raises(TuneError, match="method must be one of ga, grad"):
+    with pytest.raises(TuneError, match="method must be one of ga, cmaes, grad"):
         tune(problem, method="cma")
     with pytest.raises(TuneError, match="seed must be an integer >= 0"):
         tune(problem, seed=-1)
     with pytest.raises(TuneError, match="chunk must be an integer >= 1"):
         tune(problem, chunk=0)
+
+
+# ---------------------------------------------------------------- CMA-ES
+
+from tuning.cmaes import CMAESConfig, CMAESError  # noqa: E402
+
+CMA = CMAESConfig(pop_size=8, generations=4)
+
+
+def test_cmaes_resumed_run_equals_uninterrupted_run_bit_for_bit(problem, tmp_path):
+    full = tune(problem, method="cmaes", cmaes=CMA, seed=1, chunk=2, out_dir=tmp_path / "full")
+    best = np.array(full["history"]["best"])
+    assert len(best) == CMA.generations + 1 and np.all(np.diff(best) <= 0)  # best so far, generation 0: the mean
+    assert full["rollouts"] == 1 + CMA.rollouts() and full["generations"] == CMA.generations
+    assert full["best_exact"]["fitness"] == pytest.approx(full["best_fitness"], rel=1e-12)
+
+    def stop_after_first_chunk(gen, m):
+        if gen >= 2:
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        tune(problem, method="cmaes", cmaes=CMA, seed=1, chunk=2, out_dir=tmp_path / "cut",
+             progress_fn=stop_after_first_chunk)  # fmt: skip
+    res = tune(problem, method="cmaes", cmaes=CMA, seed=1, chunk=2, out_dir=tmp_path / "cut", resume=True)
+    assert res["resumed"]
+    assert res["history"] == full["history"] and res["best_normalized"] == full["best_normalized"]
+    assert res["best"] == full["best"] and res["rollouts"] == full["rollouts"]
+    saved = json.loads((tmp_path / "cut" / "result.json").read_text())
+    assert saved["method"] == "cmaes" and saved["best"] == full["best"]
+    with pytest.raises(TuneError, match="other settings"):
+        tune(problem, method="cmaes", cmaes=CMAESConfig(pop_size=8, generations=4, sigma_init=0.2), seed=1, chunk=2,
+             out_dir=tmp_path / "cut", resume=True)  # fmt: skip
+
+
+def test_cmaes_solves_a_small_problem():
+    """A shifted, ill-scaled quadratic in 4-D (condition 100): CMA-ES reaches the minimum
+    to 1e-8 in 120 generations of 8 (random search would need ~1e16 draws), and a run is a pure function of its seed."""
+    import jax
+    import jax.numpy as jnp
+
+    from tuning import cmaes
+
+    target = jnp.asarray([0.2, 0.7, 0.9, 0.35])
+    scale = jnp.asarray([1.0, 10.0, 3.0, 0.1]) ** 2
+
+    def f(z):
+        return jnp.sum(scale * (z - target) ** 2, axis=1)
+
+    cfg = CMAESConfig(pop_size=8, generations=120)
+    run = jax.jit(lambda k: jax.lax.scan(lambda s, _: cmaes.step(s, cfg, f), cmaes.init(k, cfg, 4), None, length=120))
+    s, rec = run(jax.random.key(0))
+    assert float(s.best_fitness) < 1e-8
+    assert float(jnp.max(jnp.abs(s.best_z - target) * jnp.sqrt(scale))) < 1e-4
+    s2, _ = run(jax.random.key(0))
+    assert float(s2.best_fitness) == float(s.best_fitness)
+    with pytest.raises(CMAESError, match="pop_size"):
+        CMAESConfig(pop_size=2)

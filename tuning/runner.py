@@ -46,6 +46,7 @@ import numpy as np
 
 from ripjax.closed_loop import config_to_toml
 
+from . import cmaes as cma_mod
 from . import ga as ga_mod
 from .fitness import Problem, metrics_to_json
 from .grad import GradConfig, GradState, Tuner
@@ -53,7 +54,7 @@ from .space import space_to_toml
 
 __all__ = ["tune", "TuneError", "default_chunk", "versions", "device_info", "METHODS"]
 
-METHODS = ("ga", "grad")
+METHODS = ("ga", "cmaes", "grad")
 CHECKPOINT = "checkpoint.npz"
 
 
@@ -223,6 +224,7 @@ def tune(
     method: str = "ga",
     ga: ga_mod.GAConfig = ga_mod.GAConfig(),
     grad: GradConfig = GradConfig(),
+    cmaes: cma_mod.CMAESConfig = cma_mod.CMAESConfig(),
     seed: int = 0,
     chunk: int | None = None,
     progress_fn: Callable[[int, dict], Any] | None = None,
@@ -249,9 +251,9 @@ def tune(
         raise TuneError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise TuneError(f"seed must be an integer >= 0, got {seed!r}")
-    total = ga.generations if method == "ga" else grad.steps
+    total = {"ga": ga.generations, "cmaes": cmaes.generations, "grad": grad.steps}[method]
     if chunk is None:
-        chunk = default_chunk(total) if method == "ga" else grad.eval_every
+        chunk = default_chunk(total) if method != "grad" else grad.eval_every
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise TuneError(f"chunk must be an integer >= 1, got {chunk!r}")
     t_start = time.perf_counter()
@@ -260,6 +262,7 @@ def tune(
         "method": method,
         "ga": ga.to_dict() if method == "ga" else None,
         "grad": grad.to_dict() if method == "grad" else None,
+        **({"cmaes": cmaes.to_dict()} if method == "cmaes" else {}),  # absent otherwise: old fingerprints stay
         "seed": seed,
         "chunk": chunk,
         "initial_population": None if initial_population is None else np.asarray(initial_population).tolist(),
@@ -349,6 +352,13 @@ def tune(
         best_z, best_f = np.asarray(state.population)[i], float(fit[i])
         history = {"best": hist["best"], "mean": hist["mean"]}
         done = gen
+    elif method == "cmaes":
+        if initial_population is not None:
+            raise TuneError("initial_population is for the GA and the gradient tuner; CMA-ES starts from "
+                            "CMAESConfig.mean_init")  # fmt: skip
+        out_c = _cmaes_loop(problem, cmaes, chunk, key, data if resume else None, ckpt, fp, progress_fn, t_start)
+        best_z, best_f, history, done, rollouts, computed, compute_s, compile_s, compile_prev, detail_rows, c_eval = out_c
+        rows0 = detail_rows
     else:
         tuner = Tuner(problem, grad)
         detail_rows = grad.starts
@@ -416,7 +426,7 @@ def tune(
         done = step
 
     t = time.perf_counter()
-    if method == "ga" and problem.dtype == jnp.float64:  # the compiled batch program is already exact
+    if method in ("ga", "cmaes") and problem.dtype == jnp.float64:  # the compiled batch program is already exact
         met, fit = c_eval(_pad_rows(best_z[None], rows0))
         det = problem.summarize(best_z[None], met, fit)
     else:
@@ -434,7 +444,7 @@ def tune(
         "best_exact": metrics_to_json(det, 0),
         "history": {k: [_json_float(x) if not isinstance(x, (int, np.integer)) else int(x) for x in v]
                     for k, v in history.items()},  # fmt: skip
-        "generations": done if method == "ga" else None,
+        "generations": done if method != "grad" else None,
         "steps": done if method == "grad" else None,
         "rollouts": int(rollouts),
         "rollouts_computed": int(computed),
@@ -467,3 +477,75 @@ def _report(progress_fn, gen, best, mean, rollouts, t_start):
         progress_fn(gen, {"best": best, "mean": mean, "rollouts": rollouts, "elapsed_s": time.perf_counter() - t_start})
 
 
+
+
+# ---------------------------------------------------------------- CMA-ES
+
+
+def _cmaes_loop(problem: Problem, cfg: cma_mod.CMAESConfig, chunk: int, key, data, ckpt, fp, progress_fn, t_start):
+    """The CMA-ES run of :func:`tune`: generation 0 is the initial mean's fitness, then
+    ``generations`` of ``pop_size`` candidates in jitted chunks, checkpointed after each
+    (evosax's state leaves, the key data, ripjax's best so far and the history)."""
+    q = 8 * len(problem.devices)
+    rows = -(-cfg.pop_size // q) * q
+    f = problem.padded_fitness(rows)
+    m, total = problem.m, cfg.generations
+    compile_s = 0.0
+    c_eval, dt = _compile(problem.evaluate, np.zeros((rows, problem.dim), np.float64), key=("eval", problem))
+    compile_s += dt
+    template = cma_mod.init(key, cfg, problem.dim)
+    if data is not None:
+        leaves, treedef = jax.tree_util.tree_flatten(template.es)
+        es = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(data[f"es_{i}"]) for i in range(len(leaves))])
+        state = cma_mod.CMAState(es=es, key=jax.random.wrap_key_data(jnp.asarray(data["key_data"])),
+                                 generation=jnp.asarray(data["generation"]), best_z=jnp.asarray(data["best_z"]),
+                                 best_fitness=jnp.asarray(data["best_fitness"]))  # fmt: skip
+        hist = {k: list(np.asarray(data[f"hist_{k}"])) for k in ("best", "mean")}
+        rollouts, compute_s, compile_prev = int(data["rollouts"]), float(data["compute_s"]), float(data["compile_s"])
+        computed = int(data["computed"])
+    else:
+        t = time.perf_counter()
+        _, fit0 = c_eval(_pad_rows(np.asarray(template.best_z)[None], rows))
+        f0 = float(np.asarray(fit0)[0])
+        compute_s = time.perf_counter() - t
+        state = template._replace(best_fitness=jnp.asarray(f0))
+        hist = {"best": [f0], "mean": [f0]}
+        rollouts, computed, compile_prev = m, rows * m, 0.0
+
+    def run_chunk(state, n_active):
+        def body(s, i):
+            def skip(s):
+                nan = jnp.full((), jnp.nan)
+                return s, {"best": nan, "mean": nan, "best_z": jnp.full((problem.dim,), jnp.nan)}
+
+            return jax.lax.cond(i < n_active, lambda s: cma_mod.step(s, cfg, f), skip, s)
+
+        return jax.lax.scan(body, state, jnp.arange(chunk))
+
+    gen = int(state.generation)
+    if gen < total:
+        c_chunk, dt = _compile(run_chunk, state, np.int32(0), key=("cmaes_chunk", problem, cfg, chunk))
+        compile_s += dt
+    _report(progress_fn, gen, hist["best"][-1], hist["mean"][-1], rollouts, t_start)
+    while gen < total:
+        n_act = min(chunk, total - gen)
+        t = time.perf_counter()
+        state, rec = c_chunk(state, np.int32(n_act))
+        rec = jax.block_until_ready(rec)
+        compute_s += time.perf_counter() - t
+        hist["best"] += [float(v) for v in np.asarray(rec["best"])[:n_act]]
+        hist["mean"] += [float(v) for v in np.asarray(rec["mean"])[:n_act]]
+        gen += n_act
+        rollouts += n_act * cfg.pop_size * m
+        computed += n_act * rows * m
+        if ckpt is not None:
+            leaves = jax.tree_util.tree_leaves(state.es)
+            _save(ckpt, {**{f"es_{i}": np.asarray(v) for i, v in enumerate(leaves)},
+                         "key_data": np.asarray(jax.random.key_data(state.key)), "generation": np.asarray(state.generation),
+                         "best_z": np.asarray(state.best_z), "best_fitness": np.asarray(state.best_fitness),
+                         "hist_best": np.array(hist["best"]), "hist_mean": np.array(hist["mean"]),
+                         "computed": np.array(computed), "rollouts": np.array(rollouts), "compute_s": np.array(compute_s),
+                         "compile_s": np.array(compile_prev + compile_s), "fingerprint": np.array(fp)})  # fmt: skip
+        _report(progress_fn, gen, hist["best"][-1], hist["mean"][-1], rollouts, t_start)
+    best_z, best_f = np.asarray(state.best_z), float(state.best_fitness)
+    return best_z, best_f, hist, gen, rollouts, computed, compute_s, compile_s, compile_prev, rows, c_eval

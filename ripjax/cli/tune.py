@@ -3,7 +3,7 @@
 ::
 
     ripjax tune [--preset NAME | --params FILE] [--controller NAME] [--config FILE.toml]
-                [--space FILE | --space-preset thesis|wide] [--method ga|grad]
+                [--space FILE|PRESET | --space-preset NAME] [--method ga|cmaes|grad]
                 [--pop N] [--gens N] [--robust M] [--reduce mean|cvar] [--seed N]
                 [--precision float64|float32] [--out DIR] [--resume DIR] [--json]
 
@@ -93,9 +93,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--controller", default=None, help="closed loop to tune (default pd+lqr)")
     p.add_argument("--config", default=None, metavar="FILE.toml", help="closed-loop settings (see simulate --print-config)")
     s = p.add_mutually_exclusive_group()
-    s.add_argument("--space", default=None, metavar="FILE.toml", help="search space: [table] key = [low, high, 'lin'|'log']")
-    s.add_argument("--space-preset", default=None, help="thesis (default) or wide")
-    p.add_argument("--method", default=None, choices=("ga", "grad"), help="ga (default) or grad")
+    s.add_argument("--space", default=None, metavar="FILE.toml|PRESET",
+                   help="search space: a TOML file ([table] key = [low, high, 'lin'|'log']) or a preset name")
+    s.add_argument("--space-preset", default=None, help="thesis (default), wide, lqr-robust, swingup-balance")
+    p.add_argument("--method", default=None, choices=("ga", "cmaes", "grad"), help="ga (default), cmaes or grad")
     p.add_argument("--pop", type=int_at_least("--pop", 1), default=None, metavar="N",
                    help="GA population (default 30; >= 2) or gradient starts (default 8)")
     p.add_argument("--gens", type=int_at_least("--gens", 0), default=None, metavar="N",
@@ -163,6 +164,7 @@ class _Bar:
 def _resolve(args):
     """(problem, method, ga_cfg, grad_cfg, seed, chunk, out_dir, resume) from ``args``."""
     from tuning.fitness import FitnessConfig, FitnessError, Problem
+    from tuning.cmaes import CMAESConfig, CMAESError
     from tuning.ga import GAConfig, GAError
     from tuning.grad import GradConfig, GradError, Surrogate
     from tuning.space import SpaceError, load_space, space_from_dict, space_preset
@@ -197,7 +199,9 @@ def _resolve(args):
             if run["grad"]:
                 g = dict(run["grad"])
                 grad_cfg = GradConfig(**{**g, "surrogate": Surrogate(**g["surrogate"])})
-            return problem, method, ga_cfg, grad_cfg, run["seed"], run["chunk"], Path(args.resume), True
+            cma_cfg = CMAESConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in run["cmaes"].items()}) \
+                if run.get("cmaes") else CMAESConfig()  # fmt: skip
+            return problem, method, ga_cfg, grad_cfg, cma_cfg, run["seed"], run["chunk"], Path(args.resume), True
 
         if args.params is not None:
             plant, preset_name = load_params(args.params), None
@@ -207,15 +211,28 @@ def _resolve(args):
         controller = args.controller or "pd+lqr"
         config = load_config(args.config) if args.config else None
         loop = build(controller, plant, config, preset_name=preset_name, source=args.config or "config")
-        if args.space is not None:
+        from tuning.space import PRESET_FITNESS, SPACE_PRESETS
+
+        sp_name = args.space_preset
+        if args.space is not None and args.space in SPACE_PRESETS and not Path(args.space).exists():
+            sp_name = args.space  # --space NAME: a preset
+        if args.space is not None and sp_name is None:
             space = load_space(args.space)
         else:
-            space = space_preset(args.space_preset or "thesis", controller)
+            space = space_preset(sp_name or "thesis", controller, plant)
         given = {"robust": args.robust, "reduce": args.reduce, "cvar_beta": args.cvar_beta, "dtype": args.precision,
                  "duration": args.duration}  # fmt: skip
         kw = {k: v for k, v in given.items() if v is not None}
         if args.x0 is not None:
             kw["x0"] = tuple(floats(args.x0, 4, "--x0"))
+        for k, v in PRESET_FITNESS.get(sp_name, {}).items():  # what the preset stands for, unless given
+            if k == "dist_preset":
+                if args.dist is None and kw.get("robust", 1) > 1:
+                    from ..distributions import dist_preset_text
+
+                    kw["scenario_dist"] = dist_preset_text(v)
+            else:
+                kw.setdefault(k, v)
         if args.dist is not None:
             if (args.robust or 1) < 2:
                 raise CliError("--dist needs --robust M (M >= 2 plants drawn from it)")
@@ -226,7 +243,17 @@ def _resolve(args):
         fcfg = FitnessConfig(**kw)
         problem = Problem(loop, space, plant, fcfg, preset_name=preset_name)
         method = args.method or "ga"
-        if method == "ga":
+        cma_cfg = CMAESConfig()
+        if method == "cmaes":
+            for a in ("elite", "crossover_fraction", "selection", "crossover", "mutation_scale", "lr"):
+                if getattr(args, a) is not None:
+                    raise CliError(f"--{a.replace('_', '-')} is not a CMA-ES option")
+            if args.pop is not None and args.pop < 4:
+                raise CliError(f"--pop (the CMA-ES population) must be an integer >= 4, got {args.pop}")
+            cma_cfg = CMAESConfig(pop_size=16 if args.pop is None else args.pop,
+                                  generations=20 if args.gens is None else args.gens)  # fmt: skip
+            ga_cfg, grad_cfg = GAConfig(), GradConfig()
+        elif method == "ga":
             if args.pop is not None and args.pop < 2:
                 raise CliError(f"--pop (the GA population) must be an integer >= 2, got {args.pop}")
             ga_kw = {"pop_size": 30 if args.pop is None else args.pop, "generations": 20 if args.gens is None else args.gens}
@@ -249,8 +276,8 @@ def _resolve(args):
             raise CliError("--lr is a gradient-tuner option; not with --method ga")
         seed = 0 if args.seed is None else args.seed
         out = Path(args.out) if args.out else Path("runs") / time.strftime(f"tune-%Y%m%d-%H%M%S-{method}-seed{seed}")
-        return problem, method, ga_cfg, grad_cfg, seed, args.chunk, out, False
-    except (SpaceError, FitnessError, GAError, GradError) as e:
+        return problem, method, ga_cfg, grad_cfg, cma_cfg, seed, args.chunk, out, False
+    except (SpaceError, FitnessError, GAError, GradError, CMAESError) as e:
         raise CliError(str(e)) from None
 
 
@@ -264,11 +291,11 @@ def run(args) -> int:
         enable_compilation_cache()
     from tuning.runner import TuneError, tune
 
-    problem, method, ga_cfg, grad_cfg, seed, chunk, out, resume = _resolve(args)
-    total = ga_cfg.generations if method == "ga" else grad_cfg.steps
-    bar = _Bar(total, "generation" if method == "ga" else "step")
+    problem, method, ga_cfg, grad_cfg, cma_cfg, seed, chunk, out, resume = _resolve(args)
+    total = {"ga": ga_cfg.generations, "cmaes": cma_cfg.generations, "grad": grad_cfg.steps}[method]
+    bar = _Bar(total, "step" if method == "grad" else "generation")
     try:
-        res = tune(problem, method=method, ga=ga_cfg, grad=grad_cfg, seed=seed, chunk=chunk, progress_fn=bar,
+        res = tune(problem, method=method, ga=ga_cfg, grad=grad_cfg, cmaes=cma_cfg, seed=seed, chunk=chunk, progress_fn=bar,
                    out_dir=out, resume=resume)  # fmt: skip
     except TuneError as e:
         raise CliError(str(e)) from None
@@ -291,8 +318,9 @@ def run(args) -> int:
         return 0
     t = res["timing"]
     ex = res["best_exact"]
-    what = f"GA, population {ga_cfg.pop_size} x {total} generations" if method == "ga" else \
-        f"gradient, {grad_cfg.starts} starts x {total} steps"  # fmt: skip
+    what = {"ga": f"GA, population {ga_cfg.pop_size} x {total} generations",
+            "cmaes": f"CMA-ES, population {cma_cfg.pop_size} x {total} generations",
+            "grad": f"gradient, {grad_cfg.starts} starts x {total} steps"}[method]  # fmt: skip
     print(f"tuned {', '.join(res['settings'])} of {res['controller']} on {res['preset'] or 'the given plant'} "
           f"({what}, {res['scenarios']} scenario(s) per candidate)")  # fmt: skip
     for k, v in res["best"].items():
