@@ -119,14 +119,45 @@ def main(argv=None) -> dict:
                      f"{s['beats_default']}/{s['seeds']} | {rb} | {s['wall_s_median']:.1f} |")  # fmt: skip
     text = "\n".join(lines) + "\n"
     if a.out is None:
-        from _results import write_results
+        from _results import OUT, write_results
 
         write_results("tune_lqr_robust" + ("_quick" if q else ""), res, text)
+        if not q:
+            plot(res, OUT / "tune_lqr_robust.png")
     else:
         a.out.mkdir(parents=True, exist_ok=True)
         (a.out / "tune_lqr_robust.json").write_text(json.dumps(res, indent=1))
         print(text)
     return res
+
+
+def plot(res: dict, path: Path) -> None:
+    """Best-so-far robust fitness against rollouts: every seed (thin) and the median (thick)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    m, pop = res["robust"], res["pop"]
+    for method, color in (("cmaes", "tab:blue"), ("ga", "tab:orange")):
+        hs = np.array([r["history"] for r in res["runs"][method]], float)
+        if method == "cmaes":
+            x = m * (1 + pop * np.arange(hs.shape[1]))
+        else:
+            x = m * (pop + GAConfig(pop_size=pop, generations=res["generations"]).n_children * np.arange(hs.shape[1]))
+        for h in hs:
+            ax.plot(x, h, color=color, lw=0.5, alpha=0.4)
+        ax.plot(x, np.median(hs, axis=0), color=color, lw=2, label=f"{method} (median of {len(hs)} seeds)")
+    ax.axhline(res["default"]["fitness"], color="k", ls="--", lw=1, label="default weights")
+    ax.set_xlabel("rollouts")
+    ax.set_ylabel("robust fitness (mean over 64 plants)")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.set_title("LQR weights, lqg on rotpen, thesis mass ranges")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 if __name__ == "__main__":
