@@ -5,6 +5,7 @@ rollouts per jitted call.
 - :mod:`tuning.fitness`: the objective (IAE and friends, penalties, robust scenarios,
   mean/CVaR) as a pure batch function;
 - :mod:`tuning.ga`: a real-coded bounded GA with elitism (ask/tell, ``lax.scan``);
+- :mod:`tuning.cmaes`: CMA-ES (evosax) over the normalized cube;
 - :mod:`tuning.grad`: gradient tuning through a differentiable rollout with smooth
   surrogates (optax Adam, clipping, multi-start);
 - :mod:`tuning.runner`: :func:`tune`, chunks, progress callback, result files,
@@ -21,6 +22,7 @@ import importlib
 # and all the others.
 _WHERE = {
     "FitnessConfig": "fitness", "FitnessError": "fitness", "Problem": "fitness",
+    "CMAESConfig": "cmaes", "CMAESError": "cmaes",
     "GAConfig": "ga", "GAError": "ga", "GAState": "ga",
     "GradConfig": "grad", "GradError": "grad", "Surrogate": "grad",
     "TuneError": "runner", "tune": "runner",
@@ -40,6 +42,8 @@ def __dir__():
 
 
 __all__ = [
+    "CMAESConfig",
+    "CMAESError",
     "FitnessConfig",
     "FitnessError",
     "GAConfig",

@@ -14,11 +14,13 @@ values. The map is applied inside ``jit`` (:meth:`SearchSpace.to_physical`), and
 :func:`gains_writer` writes the values into a closed loop's gains pytree, so a whole
 population of candidates is one ``vmap``.
 
-Only settings that are leaves of the gains pytree can be tuned inside ``jit``: the
-swing-up gains (``[pd]``, ``[ebpd]``, ``[energy]``), the supervisor's windows
-(``[supervisor]``) and the L1 settings (``[l1]``, numeric keys). LQR and Kalman weights
-(``[lqr]``, ``[kalman]``, ``[l1].Q``) go through a Riccati or Lyapunov solve outside
-``jit``; ``[timing]`` and ``[sensor]`` change the compiled program; they are refused.
+Tunable inside ``jit``: the leaves of the gains pytree -- the swing-up gains (``[pd]``,
+``[ebpd]``, ``[energy]``), the supervisor's windows (``[supervisor]``), the L1 settings
+(``[l1]``, numeric keys) -- and the LQR and Kalman weights, entry by entry on the diagonal
+(``lqr.Q0`` .. ``lqr.Q3``, ``lqr.R``, ``kalman.Vd0`` .. ``Vd3``, ``kalman.Vn0``, ``Vn1``),
+which :func:`design_writer` turns into gains with a Riccati solve per candidate
+(:mod:`ripjax.riccati`). Refused: ``[l1].Q`` and the LQR weights of an L1 loop (a Lyapunov
+solve outside ``jit``), ``[timing]`` and ``[sensor]`` (they change the compiled program).
 
 TOML form (one table per closed-loop table; a value is ``[low, high]`` (linear),
 ``[low, high, "log"]``, or ``{low = .., high = .., scale = ".."}``)::
