@@ -1,4 +1,4 @@
-"""The tuning driver: :func:`tune` runs the GA or the gradient tuner in jitted chunks,
+"""The tuning driver: :func:`tune` runs the GA, CMA-ES or the gradient tuner in jitted chunks,
 reports progress, writes results and checkpoints, and resumes bit-for-bit.
 
 Chunks. A run is a sequence of calls of one compiled program, each advancing ``chunk``
