@@ -145,6 +145,11 @@ _RULES: dict[str, tuple[Callable[[float], bool], str]] = {
     "delay": (lambda v: 0 <= v <= 1.0, "must be in [0, 1] s"),
 }
 
+# Magnitudes (SI) a nonzero field may have: the equations of motion multiply up to four
+# fields (e.g. m_p^2 l_a^2 l_1^2 in the inertia determinant), which stays finite and
+# normal in float64 inside this range; 1e300 kg does not.
+MAGNITUDE = (1e-9, 1e6)
+
 
 def validate_params(values: Mapping[str, Any], *, source: str = "parameters") -> PlantParams:
     """Check a mapping of field name -> number and return a :class:`PlantParams`.
@@ -173,6 +178,9 @@ def validate_params(values: Mapping[str, Any], *, source: str = "parameters") ->
         ok, rule = _RULES[name]
         if not ok(v):
             raise ParamsError(f"{source}: field {name!r} {rule}, got {v}")
+        if v != 0 and not MAGNITUDE[0] <= abs(v) <= MAGNITUDE[1]:
+            raise ParamsError(f"{source}: field {name!r} must be 0 or of magnitude in [{MAGNITUDE[0]:g}, "
+                              f"{MAGNITUDE[1]:g}] (SI units; beyond, the model's products overflow), got {v}")  # fmt: skip
         clean[name] = v
     if clean["l_1"] > clean["l_p"]:
         raise ParamsError(

@@ -55,12 +55,25 @@ def test_l1_norm_against_a_closed_form():
     assert l1_norm(am, b, k=1e-6, omega=1.0, horizon=20.0) == pytest.approx(1 / a, rel=1e-4)
 
 
-def test_l1_norm_condition_is_reported(qube2):
-    d = lqr_design(qube2)
-    cond = l1_norm_condition(l1_design(d), k=100.0, omega_min=0.55, omega_max=2.45, theta_max=40.0)
-    assert set(cond) == {"G_L1", "L", "product", "satisfied"}
-    assert cond["L"] == 160.0 and cond["G_L1"] > 0
-    assert cond["satisfied"] is (cond["product"] < 1)
+def test_l1_norm_condition_against_python_control(qube2):
+    """||G||_L1 of G(s) = (sI - A_m)^-1 b s / (s + omega k), the worst over the omega range,
+    against python-control's impulse response of the same transfer built as a product."""
+    import control
+
+    design = l1_design(lqr_design(qube2))
+    k, wmin, wmax = 100.0, 0.55, 2.45
+    cond = l1_norm_condition(design, k=k, omega_min=wmin, omega_max=wmax, theta_max=40.0)
+    am, b = np.asarray(design.Am, float), np.asarray(design.b, float).reshape(4, 1)
+    slow = np.min(np.abs(np.linalg.eigvals(am).real))
+    norms = []
+    for w in (wmin, 0.5 * (wmin + wmax), wmax):
+        g = control.ss(am, b, np.eye(4), np.zeros((4, 1))) * control.tf([1.0, 0.0], [1.0, w * k])
+        t = np.linspace(0.0, 10.0 / min(slow, w * k), 100_001)
+        y = np.asarray(control.impulse_response(g, t).outputs).reshape(4, -1)
+        norms.append(np.max(np.trapezoid(np.abs(y), t, axis=1)))
+    assert cond["G_L1"] == pytest.approx(max(norms), rel=5e-3)  # its 20001-point quadrature: 0.2 % high
+    assert cond["product"] == pytest.approx(cond["G_L1"] * 4 * 40.0)  # L = 4 theta_max (Hovakimyan & Cao)
+    assert cond["satisfied"] is (cond["G_L1"] * 160.0 < 1)
 
 
 @functools.cache

@@ -135,8 +135,19 @@ def test_set_host_device_count_too_late_warns_and_changes_nothing():
     assert os.environ.get("XLA_FLAGS") == before
 
 
-def test_usable_cores_is_positive():
-    assert usable_cores() >= 1
+def test_usable_cores_follows_the_affinity_mask():
+    """A process pinned to one core sees one usable core, whatever os.cpu_count() says."""
+    import subprocess
+    import sys
+
+    if not hasattr(os, "sched_setaffinity"):
+        pytest.skip("no affinity masks on this platform")
+    code = ("import os; os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]}); "
+            "from ripjax.parallel import usable_cores; print(usable_cores(), os.cpu_count())")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**os.environ, "JAX_PLATFORMS": "cpu"}).stdout.split()  # fmt: skip
+    assert out[0] == "1"
+    assert usable_cores() == len(os.sched_getaffinity(0))
 
 
 def test_sharded_refuses_what_rollout_batch_refuses(qube2):

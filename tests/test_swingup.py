@@ -183,7 +183,8 @@ def test_supervisor_switches_with_hysteresis(rotpen):
     assert (u, mode) == (-1.0, 0)
     u, mode, state = at(0.7, state)  # not re-engaged until inside alpha_switch
     assert (u, mode) == (-1.0, 0)
-    assert e_up > 0
+    # the reference the supervisor compares with: the upright energy E_up = 2 m_p g l_1 (closed form)
+    assert e_up == pytest.approx(2.0 * rotpen.m_p * rotpen.g * rotpen.l_1, rel=1e-12)
 
 
 def test_supervisor_needs_the_energy_condition(rotpen):

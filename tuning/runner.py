@@ -50,6 +50,7 @@ from . import ga as ga_mod
 from .fitness import Problem, metrics_to_json
 from .grad import GradConfig, GradState, Tuner
 from .space import space_to_toml
+from ripjax.io import atomic_savez, atomic_write_text
 
 __all__ = ["tune", "TuneError", "default_chunk", "versions", "device_info", "METHODS"]
 
@@ -187,9 +188,36 @@ def _pad_rows(z, rows: int) -> np.ndarray:
 
 
 def _save(path: Path, arrays: dict) -> None:
-    tmp = path.with_name(path.stem + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    atomic_savez(path, **arrays)
+
+
+def _load_checkpoint(ckpt: Path, out_dir) -> dict:
+    """The checkpoint's arrays; a corrupt, truncated or foreign file is a :class:`TuneError`."""
+    try:
+        with np.load(ckpt, allow_pickle=False) as d:
+            return {k: d[k] for k in d.files}
+    except Exception as e:  # BadZipFile, "pickled data", EOFError, OSError, ...
+        raise TuneError(f"resume: {str(ckpt)!r} is not a readable checkpoint ({type(e).__name__}: {e}); "
+                        "start a new run") from None  # fmt: skip
+
+
+def tuned_config(problem: Problem, best: dict) -> dict:
+    """The resolved closed-loop configuration with the tuned settings ``best`` (``{"table.key":
+    value}``) in it, and a ``[run]`` table (controller, preset, x0, duration, dt) so that
+    ``ripjax simulate --config closed_loop.toml`` replays the tuned loop from the tuner's
+    start state over its horizon on the nominal plant."""
+    import copy
+
+    cfg = copy.deepcopy(problem.loop.config)
+    for s in problem.space.settings:
+        if s.name in best and s.table in cfg and s.key in cfg[s.table]:
+            cfg[s.table][s.key] = float(best[s.name])
+    run = {"controller": problem.loop.name, "x0": [float(v) for v in problem.cfg.x0],
+           "duration": float(problem.cfg.duration), "dt": float(problem.cfg.dt)}  # fmt: skip
+    if problem.preset_name:
+        run["preset"] = problem.preset_name
+    cfg["run"] = run
+    return cfg
 
 
 def _state_arrays(method: str, state) -> dict:
@@ -270,15 +298,20 @@ def tune(
     if resume:
         if ckpt is None or not ckpt.exists():
             raise TuneError(f"resume: no checkpoint {CHECKPOINT} in {out_dir!r}")
-        data = np.load(ckpt)
-        if str(data["fingerprint"]) != fp:
-            raise TuneError(f"resume: the checkpoint in {out_dir!r} was made with other settings "
+        data = _load_checkpoint(ckpt, out_dir)
+        if "fingerprint" not in data or str(data["fingerprint"]) != fp:
+            raise TuneError(f"resume: the checkpoint in {str(out_dir)!r} was made with other settings "
                             "(problem, method, GA/gradient settings, seed or chunk differ)")  # fmt: skip
+        need = (("population", "fitness", "key_data", "generation", "hist_best", "hist_mean", "hist_best_z")
+                if method == "ga" else ("w", "step", "best_z", "best_fitness", "hist_best", "hist_steps"))
+        need += ("rollouts", "compute_s", "compile_s", "computed")
+        missing = [k for k in need if k not in data]
+        if missing:
+            raise TuneError(f"resume: {str(ckpt)!r} is incomplete (no {missing[0]!r}); start a new run")
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "run.json").write_text(json.dumps({**settings, "fingerprint": fp}, indent=2, default=str))
-        (out / "closed_loop.toml").write_text(config_to_toml(problem.loop.config))
-        (out / "space.toml").write_text(space_to_toml(problem.space))
+        atomic_write_text(out / "run.json", json.dumps({**settings, "fingerprint": fp}, indent=2, default=str))
+        atomic_write_text(out / "space.toml", space_to_toml(problem.space))
 
     key = jax.random.key(seed)
     compile_s = 0.0
@@ -290,6 +323,10 @@ def tune(
         rows0, rows1 = eval_rows(problem, ga)
         detail_rows = rows0
         if resume:
+            ok = (np.shape(data["population"]) == (ga.pop_size, problem.dim) and np.shape(data["fitness"]) == (ga.pop_size,)
+                  and np.shape(data["generation"]) == () and 0 <= int(data["generation"]) <= total)  # fmt: skip
+            if not ok:
+                raise TuneError(f"resume: {str(ckpt)!r} does not hold this run's population; start a new run")
             state = _restore_state("ga", data, None)
             hist = {k: list(np.asarray(data[f"hist_{k}"])) for k in ("best", "mean")}
             hist_z = list(np.asarray(data["hist_best_z"]))
@@ -415,6 +452,7 @@ def tune(
         history = {**hist, "steps": hist_steps}
         done = step
 
+    compute_prev = float(data["compute_s"]) if resume else 0.0
     t = time.perf_counter()
     if method == "ga" and problem.dtype == jnp.float64:  # the compiled batch program is already exact
         met, fit = c_eval(_pad_rows(best_z[None], rows0))
@@ -444,6 +482,7 @@ def tune(
             "compile_s": compile_s + (compile_prev if resume else 0.0),
             "compile_s_this_process": compile_s,
             "compute_s": compute_s,
+            "compute_s_this_process": compute_s - compute_prev,
             "rescore_s": rescore_s,
             "wall_s": time.perf_counter() - t_start,
             "rollout_steps_per_s": (int(computed) * rc.n_steps / compute_s) if compute_s > 0 else None,
@@ -458,7 +497,8 @@ def tune(
     if extra:
         result.update(extra)
     if out is not None:
-        (out / "result.json").write_text(json.dumps(result, indent=2))
+        atomic_write_text(out / "closed_loop.toml", config_to_toml(tuned_config(problem, result["best"])))
+        atomic_write_text(out / "result.json", json.dumps(result, indent=2))
     return result
 
 

@@ -12,6 +12,7 @@ arguments exit with status 2 and a one-line ``ripjax: error: ...`` message namin
 from __future__ import annotations
 
 import importlib
+import re
 import sys
 from typing import Sequence
 
@@ -22,8 +23,40 @@ __all__ = ["main"]
 SUBCOMMANDS = ("params", "model", "simulate", "viz", "sweep", "tune", "identify")  # modules here, in ``ripjax --help`` order
 
 
+_NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|nan)$", re.IGNORECASE)
+
+
+def _join_negative_values(argv: list[str]) -> list[str]:
+    """``--opt -1e-3`` -> ``--opt=-1e-3``: argparse takes a token like ``-1e-3`` for an
+    option and says "expected one argument"; joined, the option's own check names the
+    allowed range."""
+    out, i = [], 0
+    while i < len(argv):
+        a = argv[i]
+        if (a.startswith("--") and "=" not in a and a != "--" and i + 1 < len(argv)
+                and _NEGATIVE_NUMBER.match(argv[i + 1])):  # fmt: skip
+            out.append(f"{a}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("ripjax")
+    except PackageNotFoundError:
+        from .. import __version__
+
+        return __version__
+
+
 def _build_parser() -> Parser:
     parser = Parser(prog="ripjax", description="Rotary inverted (Furuta) pendulum: model, simulate, tune.")
+    parser.add_argument("--version", action="version", version=f"ripjax {_version()}")
     sub = parser.add_subparsers(dest="command", parser_class=Parser)
     for name in SUBCOMMANDS:
         importlib.import_module(f".{name}", __name__).add_parser(sub)
@@ -34,7 +67,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = _build_parser()
 
     def parse_and_run(argv):
-        args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+        args = parser.parse_args(_join_negative_values(list(sys.argv[1:] if argv is None else argv)))
         if args.command is None:
             return parser.print_help() or 0  # print_help returns None
         return args.func(args)

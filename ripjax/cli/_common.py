@@ -25,16 +25,24 @@ class Parser(argparse.ArgumentParser):
 
 
 def run_reporting_errors(func, args) -> int:
-    """``func(args)``; a user error (bad argument, parameter or config file) is printed as
-    ``ripjax: error: ...`` on stderr and gives exit status 2."""
+    """``func(args)``; a user error (bad argument, parameter or config file, an output path
+    that cannot be written, a file-system error) is printed as ``ripjax: error: ...`` on
+    stderr and gives exit status 2; Ctrl-C gives one line and exit status 130."""
     from ..closed_loop import ConfigError
+    from ..io import OutputError, os_error_message
     from ..params import ParamsError
 
     try:
         return func(args)
-    except (CliError, ParamsError, ConfigError) as e:
+    except (CliError, ParamsError, ConfigError, OutputError) as e:
         print(f"ripjax: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:
+        print(f"ripjax: error: {os_error_message(e)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("\nripjax: interrupted", file=sys.stderr)
+        return 130
 
 
 # ------------------------------------------------------------------ the plant
@@ -60,11 +68,49 @@ def preset_name(args):
     return None if args.params is not None else (args.preset or DEFAULT_PRESET)
 
 
-def closed_loop(args, p):
-    """The closed loop ``--controller`` [``--config``] on plant ``p``."""
-    from ..closed_loop import build, load_config
+RUN_KEYS = {"controller": str, "preset": str, "x0": list, "duration": float, "dt": float}
 
-    config = load_config(args.config) if args.config else None
+
+def split_run_table(config: dict, source: str) -> tuple[dict, dict]:
+    """``(closed-loop tables, [run] table)`` of a loaded config: ``[run]`` (written by
+    ``ripjax tune`` into ``closed_loop.toml``) holds the controller, preset, start state
+    ``x0`` [rad, rad/s], horizon ``duration`` [s] and plant step ``dt`` [s] of the run that
+    the settings come from; each key is checked."""
+    from ..closed_loop import ConfigError
+
+    config = dict(config)
+    run = config.pop("run", {})
+    if not isinstance(run, dict):
+        raise ConfigError(f"{source}: [run] must be a table of key = value")
+    for k, v in run.items():
+        if k not in RUN_KEYS:
+            raise ConfigError(f"{source}: run.{k} is not a setting; allowed in [run]: {', '.join(RUN_KEYS)}")
+        want = RUN_KEYS[k]
+        if want is str and not isinstance(v, str):
+            raise ConfigError(f"{source}: run.{k} must be a string, got {v!r}")
+        if want is float and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0):
+            raise ConfigError(f"{source}: run.{k} must be a finite number > 0, got {v!r}")
+        if want is list and (not isinstance(v, list) or len(v) != 4 or not all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)):  # fmt: skip
+            raise ConfigError(f"{source}: run.x0 must be a list of 4 finite numbers, got {v!r}")
+    return config, run
+
+
+def loop_config(args) -> tuple[dict | None, dict]:
+    """``--config``'s closed-loop tables and its ``[run]`` table (empty without one)."""
+    from ..closed_loop import load_config
+
+    if not getattr(args, "config", None):
+        return None, {}
+    return split_run_table(load_config(args.config), args.config)
+
+
+def closed_loop(args, p, config=None):
+    """The closed loop ``--controller`` [``--config``] on plant ``p``."""
+    from ..closed_loop import build
+
+    if config is None:
+        config, _ = loop_config(args)
     return build(args.controller, p, config, preset_name=preset_name(args), source=args.config or "config")
 
 
@@ -144,12 +190,18 @@ def add_recording_args(p: argparse.ArgumentParser) -> None:
 
 def recording_path(args) -> Path | None:
     """Where ``--rerun``/``--spawn`` ask for a recording: ``--rerun`` itself, a temporary
-    file with ``--spawn`` alone, ``None`` when neither was given."""
+    file with ``--spawn`` alone, ``None`` when neither was given. Checked (suffix, folder
+    writable, not under a file) so that a bad path is refused before any work."""
+    from ..io import OutputError, check_output_file
+
     if getattr(args, "rerun", None):
         path = Path(args.rerun)
         if path.suffix != ".rrd":
             raise CliError(f"--rerun: the recording must be a .rrd file, got {str(path)!r}")
-        return path
+        try:
+            return check_output_file(path, "--rerun", ".rrd")
+        except OutputError as e:
+            raise CliError(str(e)) from None
     if getattr(args, "spawn", False):
         return Path(tempfile.mkdtemp(prefix="ripjax-")) / "recording.rrd"
     return None
@@ -219,6 +271,13 @@ def record_source(args) -> int:
 
     from ..viz import recording as R
 
+    if args.out is not None:
+        from ..io import OutputError, check_output_file
+
+        try:
+            check_output_file(args.out, "--out", ".rrd")
+        except OutputError as e:
+            raise CliError(str(e)) from None
     if src.is_file():
         if src.suffix != ".npz":
             raise CliError(f"expected a .npz trajectory or a folder, got {str(src)!r}")
@@ -306,6 +365,7 @@ def _best_rollout(src: Path, result: dict, problem: dict, plant):
     from ..engine import rollout
 
     config = load_config(src / "closed_loop.toml") if (src / "closed_loop.toml").is_file() else {}
+    config, _ = split_run_table(config, str(src / "closed_loop.toml"))
     for name, value in dict(result["best"]).items():
         table, key = name.split(".", 1)
         config.setdefault(table, {})[key] = float(value)
@@ -318,3 +378,49 @@ def _best_rollout(src: Path, result: dict, problem: dict, plant):
     res = rollout(plant, cl.controller, cl.gains, jnp.asarray(x0, jnp.float64), cfg, sensor=cl.sensor,
                   key=jax.random.key(0))  # fmt: skip
     return res
+
+
+# ------------------------------------------------------------------ metrics and memory
+
+
+def applicable_metrics(controller: str, metrics: dict) -> dict:
+    """The metrics that mean something for the loop ``controller``: an open loop has no
+    success, swing-up or mode; a loop without both a swing-up and a stabilizer has no
+    swing-up time (a lone stabilizer counts as engaged from t = 0, a lone swing-up never
+    hands over) and no mode; an infinite time (never) is ``None``."""
+    drop: set[str] = set()
+    if controller == "open-loop":
+        drop = {"success", "swingup_time", "mode_final", "t_last_out"}
+    else:
+        from ..closed_loop import parse_name
+
+        sw, st = parse_name(controller)
+        if sw is None or st is None:
+            drop = {"swingup_time", "mode_final"}
+    out = {}
+    for k, v in metrics.items():
+        if k in drop:
+            continue
+        if isinstance(v, float) and not math.isfinite(v):
+            v = None
+        out[k] = v
+    return out
+
+
+def memory_budget() -> int:
+    """Bytes a run may plan to hold: half the machine's physical memory (at least 1 GiB)."""
+    import os
+
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        total = 8 << 30
+    return max(1 << 30, total // 2)
+
+
+def fmt_bytes(b: float) -> str:
+    for unit in ("B", "KB", "MB", "GB", "TB"):
+        if b < 1024 or unit == "TB":
+            return f"{b:.3g} {unit}"
+        b /= 1024
+    return f"{b:.3g} TB"

@@ -12,77 +12,143 @@
 from __future__ import annotations
 
 import json
-import math
 
-from ._common import (CliError, add_plant_args, add_recording_args, closed_loop, floats, plant, positive_float,
-                      preset_name, recording_path)  # fmt: skip
+from ._common import (CliError, add_plant_args, add_recording_args, applicable_metrics, closed_loop, floats,
+                      fmt_bytes, int_at_least, loop_config, memory_budget, plant, positive_float, preset_name,
+                      recording_path)  # fmt: skip
+
+# bytes held per saved controller sample (t, x, u and the controller's values, float64, in
+# the rollout's output, its host copy and the trajectory with the final state appended)
+BYTES_PER_SAMPLE = 320
+MAX_STEPS = 2**31 - 1  # plant steps of one rollout (the scan's step counter is int32)
 
 
 def add_parser(subparsers):
     p = subparsers.add_parser("simulate", help="simulate one rollout")
     add_plant_args(p)
-    p.add_argument("--controller", default="open-loop",
-                   help="open-loop, lqr, lqg, l1-lqg, energy, pd, ebpd, or SWINGUP+STABILIZER (e.g. ebpd+l1-lqg)")
-    p.add_argument("--config", default=None, metavar="FILE.toml", help="closed-loop settings (see --print-config)")
+    p.add_argument("--controller", default=None,
+                   help="open-loop (default), lqr, lqg, l1-lqg, energy, pd, ebpd, or SWINGUP+STABILIZER (e.g. "
+                        "ebpd+l1-lqg); default: the [run] table's of --config, else open-loop")  # fmt: skip
+    p.add_argument("--config", default=None, metavar="FILE.toml",
+                   help="closed-loop settings (see --print-config); a [run] table (tune's closed_loop.toml) gives "
+                        "the controller, preset, x0, duration and dt that are not given here")  # fmt: skip
     p.add_argument("--print-config", default=None, metavar="NAME", help="print the default settings of NAME as TOML")
-    p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
+    p.add_argument("--seed", type=int_at_least("--seed", 0), default=0, help="seed of the sensor noise (>= 0)")
     p.add_argument("--input", default=None, metavar="SPEC", help="zero | const:V | step:V@T0 | sine:A@F | chirp:A@F0-F1")
-    p.add_argument("--x0", default=None, metavar="TH,THD,AL,ALD", help="initial state (alpha = 0 hanging down)")
-    p.add_argument("--duration", type=positive_float("--duration"), default=5.0, metavar="S")
-    p.add_argument("--dt", type=positive_float("--dt"), default=1e-3, metavar="S")
-    p.add_argument("--out", default=None, metavar="FILE.npz")
+    p.add_argument("--x0", default=None, metavar="TH,THD,AL,ALD",
+                   help="initial state [rad, rad/s] (alpha = 0 hanging down). Default: a stabilizer starts 15.66 deg "
+                        "off upright; a swing-up 0.05 rad off hanging (as tune does: from exact rest a PD swing-up "
+                        "does nothing); open loop at rest")  # fmt: skip
+    p.add_argument("--duration", type=positive_float("--duration"), default=None, metavar="S",
+                   help="simulated time [s] (default 5)")
+    p.add_argument("--dt", type=positive_float("--dt"), default=None, metavar="S",
+                   help="plant (RK4) step [s] (default 0.001); the controller's sample time must be a multiple")
+    p.add_argument("--save-every", type=int_at_least("--save-every", 1), default=1, metavar="K",
+                   help="keep every K-th controller sample of the trajectory (default 1: all)")
+    p.add_argument("--out", default=None, metavar="FILE.npz",
+                   help="write the trajectory, the plant parameters and the loop settings to this .npz file")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     add_recording_args(p)
     p.set_defaults(func=run)
     return p
 
 
+SWINGUP_X0 = [0.0, 0.0, 0.05, 0.0]  # tune's default start: a PD swing-up does nothing from exact rest
+
+
 def run(args) -> int:
-    import jax
-    import jax.numpy as jnp
     import numpy as np
 
     from ..closed_loop import config_to_toml, default_config, parse_name
     from ..controllers.open_loop import parse_input_spec
-    from ..engine import RolloutConfig, rollout
+    from ..engine import RolloutConfig
+    from ..io import OutputError, check_output_file
 
+    config, run_table = loop_config(args)
+    if args.controller is None:
+        args.controller = run_table.get("controller", "open-loop")
+    if args.preset is None and args.params is None and "preset" in run_table:
+        args.preset = run_table["preset"]
     p = plant(args)
     if args.print_config:
         parse_name(args.print_config)
         print(config_to_toml(default_config(p, args.print_config, preset_name(args))), end="")
         return 0
-    sensor, key, cl = None, None, None
+    duration = args.duration if args.duration is not None else run_table.get("duration", 5.0)
+    dt = args.dt if args.dt is not None else run_table.get("dt", 1e-3)
+    # every output path is checked before any work
+    try:
+        out = None if args.out is None else check_output_file(args.out, "--out", ".npz")
+    except OutputError as e:
+        raise CliError(str(e)) from None
+    rec_path = recording_path(args)
+    sensor, cl = None, None
     if args.controller == "open-loop":
+        if args.config is not None:
+            raise CliError("--config sets a closed loop; it does nothing with --controller open-loop")
         if args.input is None:
             raise CliError("--input SPEC is required with --controller open-loop (e.g. zero, const:1, sine:2@1)")
         try:
-            ctrl, gains = parse_input_spec(args.input, args.duration)
+            ctrl, gains = parse_input_spec(args.input, duration)
         except ValueError as e:
             raise CliError(f"--input: {e}") from None
         x0_default = [0.0, 0.0, 0.0, 0.0]
     else:
         if args.input is not None:
             raise CliError("--input is only for --controller open-loop")
-        cl = closed_loop(args, p)
+        cl = closed_loop(args, p, config)
         ctrl, gains, sensor = cl.controller, cl.gains, cl.sensor
-        key = jax.random.key(args.seed)
         swing, _ = parse_name(args.controller)
-        # a stabilizer alone starts from the thesis's 15.66 degree tilt; a swing-up hanging
-        x0_default = [0.0, 0.0, 0.0, 0.0] if swing else [0.0, 0.0, float(np.pi + np.deg2rad(15.66)), 0.0]
-    x0 = floats(args.x0, 4, "--x0") if args.x0 else x0_default
+        # a stabilizer alone starts from the thesis's 15.66 degree tilt; a swing-up 0.05 rad off hanging
+        x0_default = list(SWINGUP_X0) if swing else [0.0, 0.0, float(np.pi + np.deg2rad(15.66)), 0.0]
+        x0_default = run_table.get("x0", x0_default)
+    x0 = floats(args.x0, 4, "--x0") if args.x0 else [float(v) for v in x0_default]
     try:
-        kw = dict(duration=args.duration, dt=args.dt, save_every=1)
-        cfg = RolloutConfig(**kw) if cl is None else cl.rollout_config(**kw)
+        kw = dict(duration=duration, dt=dt)
+        probe = RolloutConfig(**kw) if cl is None else cl.rollout_config(**kw)
     except ValueError as e:
         raise CliError(str(e)) from None
+    if probe.n_steps > MAX_STEPS:
+        raise CliError(f"--duration {duration} at --dt {dt} is {probe.n_steps:.3g} RK4 steps; one rollout takes at "
+                       f"most {MAX_STEPS} (--duration <= {MAX_STEPS * dt:.4g} s at this dt)")  # fmt: skip
+    k = args.save_every
+    need = (probe.n_ticks // k + 2) * BYTES_PER_SAMPLE
+    budget = memory_budget()
+    if need > budget:
+        fit_s = budget / BYTES_PER_SAMPLE * k * probe.ctrl_dt
+        k_fit = -(-probe.n_ticks * BYTES_PER_SAMPLE // budget)
+        raise CliError(f"--duration {duration} s would keep {probe.n_ticks // k:.3g} samples ({fmt_bytes(need)}, more "
+                       f"than the {fmt_bytes(budget)} this run may use): use --duration <= {fit_s:.4g} s or "
+                       f"--save-every >= {k_fit}")  # fmt: skip
+    if probe.n_ticks % k:
+        raise CliError(f"--save-every {k} must divide the number of controller samples {probe.n_ticks}")
+    cfg = RolloutConfig(**kw, save_every=k) if cl is None else cl.rollout_config(**kw, save_every=k)
+    return _simulate(args, p, cl, ctrl, gains, sensor, x0, cfg, out, rec_path)
+
+
+def _simulate(args, p, cl, ctrl, gains, sensor, x0, cfg, out, rec_path) -> int:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from ..engine import rollout
+    from ..params import params_to_dict
+
+    key = None if cl is None else jax.random.key(args.seed)
     res = rollout(p, ctrl, gains, jnp.asarray(x0, jnp.float64), cfg, sensor=sensor, key=key)
     from ..viz import from_rollout, save_npz
 
     traj = from_rollout(res, cfg)
     t, x, u, extra = traj
     m = {k: (bool(v) if np.asarray(v).dtype == bool else float(v)) for k, v in res.metrics._asdict().items()}
-    if args.out:
-        save_npz(args.out, traj, metrics=m, controller=args.controller, input=args.input or "", dt=cfg.dt)
+    shown = applicable_metrics(args.controller, m)
+    if out is not None:
+        meta = {"controller": args.controller, "input": args.input or "", "dt": cfg.dt,
+                "params": json.dumps(params_to_dict(p)), "x0": np.asarray(x0, np.float64),
+                "config": json.dumps({} if cl is None else cl.config)}  # fmt: skip
+        if preset_name(args):
+            meta["preset"] = preset_name(args)
+        save_npz(out, traj, metrics=m, **meta)
     summary = {
         "controller": args.controller,
         "input": args.input,
@@ -91,27 +157,27 @@ def run(args) -> int:
         "n_steps": cfg.n_steps,
         "x0": x0,
         "x_final": [float(v) for v in x[-1]],
-        "metrics": {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in m.items()},
-        "out": args.out,
+        "metrics": shown,
+        "out": None if out is None else str(out),
     }
     if args.json:
         print(json.dumps(summary))
     else:
         what = f"input {args.input}" if args.input else f"controller {args.controller}"
-        print(f"simulated {cfg.duration} s at dt = {cfg.dt} s ({cfg.n_steps} RK4 steps), {what}")
+        print(f"simulated {cfg.duration} s at dt = {cfg.dt} s ({cfg.n_steps} RK4 steps), {what}, "
+              f"from x0 = {', '.join(f'{v:.6g}' for v in x0)}")  # fmt: skip
         print("final state: " + ", ".join(f"{k} = {v:.6g}" for k, v in zip(("theta", "theta_dot", "alpha", "alpha_dot"), x[-1])))
-        for k, v in summary["metrics"].items():
-            print(f"  {k}: {v}")
-        if args.out:
-            print(f"trajectory written to {args.out}")
-    path = recording_path(args)
-    if path is not None:  # a Rerun recording of the run; the energy reference: the swing-up's e_ref, else E_up
+        for k, v in shown.items():
+            print(f"  {k}: {'never' if v is None and k in ('swingup_time', 't_diverged') else v}")
+        if out is not None:
+            print(f"trajectory written to {out}")
+    if rec_path is not None:  # a Rerun recording of the run; the energy reference: the swing-up's e_ref, else E_up
         from ..viz.recording import record_trajectory
 
         config = {} if cl is None else cl.config
         e_ref = next((float(config[t]["e_ref"]) for t in ("ebpd", "energy") if "e_ref" in config.get(t, {})), None)
-        record_trajectory(path, {"t": t, "x": x, "u": u, "extra": extra}, p, e_ref=e_ref,
+        record_trajectory(rec_path, {"t": t, "x": x, "u": u, "extra": extra}, p, e_ref=e_ref,
                           name=f"simulate {args.controller}", spawn=args.spawn)  # fmt: skip
         if not args.json:
-            print(f"recording written to {path} (open it with: rerun {path})")
+            print(f"recording written to {rec_path} (open it with: rerun {rec_path})")
     return 0

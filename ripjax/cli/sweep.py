@@ -29,6 +29,7 @@ import time
 import warnings
 from pathlib import Path
 
+from ..io import atomic_write_text
 from ._common import (CliError, add_plant_args, add_recording_args, closed_loop, int_at_least, plant, positive_float,
                       preset_name, recording_path, sweep_sample)  # fmt: skip
 
@@ -49,9 +50,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--chunk", type=int_at_least("--chunk", 1), default=16384, metavar="N",
                    help="rollouts per jitted call (default 16384)")  # fmt: skip
     p.add_argument("--seed", type=int_at_least("--seed", 0), default=0, metavar="N")
-    p.add_argument("--out", default=None, metavar="DIR", help="write summary.json, samples.*, sensitivity.png here")
-    p.add_argument("--duration", type=positive_float("--duration"), default=5.0, metavar="S")
-    p.add_argument("--dt", type=positive_float("--dt"), default=1e-3, metavar="S")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="write summary.json, samples.*, sensitivity.png here (an empty or new folder; see --overwrite)")
+    p.add_argument("--overwrite", action="store_true", help="replace the files of a run already in --out")
+    p.add_argument("--duration", type=positive_float("--duration"), default=5.0, metavar="S",
+                   help="simulated time per rollout [s] (default 5)")
+    p.add_argument("--dt", type=positive_float("--dt"), default=1e-3, metavar="S",
+                   help="plant (RK4) step [s] (default 0.001); the controller's sample time must be a multiple")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32", help="rollout precision (default float32)")
     p.add_argument("--format", choices=("parquet", "csv"), default=None, help="per-sample file (default parquet)")
     p.add_argument("--bins", type=int_at_least("--bins", 1), default=10, help="sensitivity bins per entry")
@@ -134,12 +139,63 @@ def run(args) -> int:
     except DistributionError as e:
         raise CliError(str(e)) from None
     rec_path = recording_path(args)  # a bad --rerun is refused before the sweep runs
+    import os
+
+    cores = os.cpu_count() or 1
+    if args.devices is not None and args.devices > cores:
+        raise CliError(f"--devices must be <= {cores} (the CPU cores of this machine), got {args.devices}")
+    if args.config is not None:
+        from ._common import loop_config
+
+        loop_config(args)  # a bad --config is refused before JAX starts
+    _check_horizon(args)
     _start_jax(args)
 
+    from ..io import OutputDir
     from ..sweep import run_sweep
 
     model = plant(args)
     cl = closed_loop(args, model)
+    try:
+        cl.rollout_config(args.duration, dt=args.dt)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    guard = None
+    if args.out is not None and (args.process_id or 0) == 0:
+        guard = OutputDir(args.out, "sweep").claim(overwrite=args.overwrite)
+    try:
+        return _run(args, model, cl, dist, rec_path, run_sweep)
+    finally:
+        if guard is not None:
+            guard.release()
+
+
+MAX_STEPS = 2**31 - 1  # plant steps of one rollout (the scan's step counter is int32)
+BYTES_PER_SAMPLE = 320  # a re-simulated best/median/worst trajectory, per kept controller sample
+
+
+def _check_horizon(args) -> None:
+    """Refuse, before any work, a horizon that one rollout cannot run or whose three
+    re-simulated trajectories (best, median, worst) cannot be held in memory."""
+    from ._common import fmt_bytes, memory_budget
+
+    steps = args.duration / args.dt
+    if steps > MAX_STEPS:
+        raise CliError(f"--duration {args.duration} at --dt {args.dt} is {steps:.3g} RK4 steps; a rollout takes at most "
+                       f"{MAX_STEPS} (--duration <= {MAX_STEPS * args.dt:.4g} s at this dt)")  # fmt: skip
+    if args.no_trajectories or (args.out is None and args.rerun is None):
+        return
+    need, budget = 3 * steps * BYTES_PER_SAMPLE, memory_budget()
+    if need > budget:
+        fit = budget / (3 * BYTES_PER_SAMPLE) * args.dt
+        raise CliError(f"--duration {args.duration} s: the best/median/worst trajectories would take {fmt_bytes(need)}, "
+                       f"more than the {fmt_bytes(budget)} this run may use: use --duration <= {fit:.4g} s or "
+                       f"--no-trajectories")  # fmt: skip
+
+
+def _run(args, model, cl, dist, rec_path, run_sweep) -> int:
+    from ..distributions import DistributionError
+
     try:
         res = run_sweep(
             cl, model, dist, n=args.n, chunk=args.chunk, seed=args.seed, duration=args.duration, dt=args.dt,
@@ -160,7 +216,7 @@ def run(args) -> int:
         reps = save_best_median_worst(res, cl, model, dist, args.out if want_npz else None)
         if want_npz:
             res.setdefault("files", {})["trajectories"] = [f"{r}.npz" for r in reps]
-            Path(args.out, "summary.json").write_text(json.dumps(res, indent=1))
+            atomic_write_text(Path(args.out, "summary.json"), json.dumps(res, indent=1))
         if rec_path is not None:  # the best, median and worst samples, labelled with their rows
             from ..viz.recording import record_sweep
 
@@ -192,6 +248,11 @@ def _print_summary(res: dict, out) -> None:
     print(f"success: {'-' if rate is None else f'{100 * rate:.2f} %'} of {res['accepted']} "
           f"(95 % Wilson [{100 * lo:.2f}, {100 * hi:.2f}] %)")  # fmt: skip
     qs = res["quantiles"]["success"]
+    from ..closed_loop import parse_name
+
+    sw, st = parse_name(res["setup"]["controller"])
+    if sw is None or st is None:  # a lone stabilizer or swing-up has no swing-up time
+        qs = {m: q for m, q in qs.items() if m != "swingup_time"}
     if res["success"]:
         print("quantiles over successful rollouts (5 / 50 / 95 %):")
         for m, q in qs.items():

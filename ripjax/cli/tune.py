@@ -31,7 +31,8 @@ import time
 import warnings
 from pathlib import Path
 
-from ._common import CliError, add_recording_args, float_in, floats, int_at_least, recording_path, record_source
+from ._common import (CliError, add_recording_args, float_in, floats, int_at_least, recording_path, record_source,
+                      split_run_table)  # fmt: skip
 
 TUNE_DEFAULT_PRESET = "rotpen"
 _T_IMPORT = time.time()
@@ -127,6 +128,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="gradient tuner Adam learning rate (default 0.05)")
     p.add_argument("--out", default=None, metavar="DIR", help="output directory (default runs/tune-<time>)")
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR from its checkpoint")
+    p.add_argument("--overwrite", action="store_true", help="replace the files of a run already in --out")
     p.add_argument("--json", action="store_true", help="print result.json instead of a summary")
     p.add_argument("--no-cache", action="store_true", help="do not use JAX's persistent compilation cache")
     add_recording_args(p)
@@ -160,15 +162,44 @@ class _Bar:
 # ---------------------------------------------------------------- the command
 
 
+def _resume_settings(run: dict, run_file: Path, args):
+    """The settings of the run stored in ``run.json`` (as :func:`_resolve` returns them)."""
+    from tuning.fitness import FitnessConfig, Problem
+    from tuning.ga import GAConfig
+    from tuning.grad import GradConfig, Surrogate
+    from tuning.space import space_from_dict
+
+    from ..closed_loop import build
+    from ..params import params_from_dict
+
+    d = run["problem"]
+    plant = params_from_dict(d["plant"], source=str(run_file))
+    loop = build(d["controller"], plant, d["closed_loop_config"], preset_name=d["preset"], source=str(run_file))
+    space = space_from_dict(d["space"], source=str(run_file))
+    f = dict(d["fitness"])
+    f["weights"] = tuple((k, float(v)) for k, v in f["weights"].items())
+    for k in ("x0", "perturb_fields", "x0_spread"):
+        f[k] = tuple(f[k])
+    fcfg = FitnessConfig(**f)
+    problem = Problem(loop, space, plant, fcfg, preset_name=d["preset"])
+    method = run["method"]
+    ga_cfg = GAConfig(**run["ga"]) if run["ga"] else GAConfig()
+    grad_cfg = GradConfig()
+    if run["grad"]:
+        g = dict(run["grad"])
+        grad_cfg = GradConfig(**{**g, "surrogate": Surrogate(**g["surrogate"])})
+    return problem, method, ga_cfg, grad_cfg, run["seed"], run["chunk"], Path(args.resume), True
+
+
 def _resolve(args):
     """(problem, method, ga_cfg, grad_cfg, seed, chunk, out_dir, resume) from ``args``."""
     from tuning.fitness import FitnessConfig, FitnessError, Problem
     from tuning.ga import GAConfig, GAError
-    from tuning.grad import GradConfig, GradError, Surrogate
-    from tuning.space import SpaceError, load_space, space_from_dict, space_preset
+    from tuning.grad import GradConfig, GradError
+    from tuning.space import SpaceError, load_space, space_preset
 
     from ..closed_loop import build, load_config
-    from ..params import load_params, params_from_dict, preset
+    from ..params import load_params, preset
 
     try:
         if args.resume is not None:
@@ -181,23 +212,14 @@ def _resolve(args):
                 run = json.loads(run_file.read_text())
             except OSError:
                 raise CliError(f"--resume: {args.resume!r} has no run.json (not a tuning run directory)") from None
-            d = run["problem"]
-            plant = params_from_dict(d["plant"], source=str(run_file))
-            loop = build(d["controller"], plant, d["closed_loop_config"], preset_name=d["preset"], source=str(run_file))
-            space = space_from_dict(d["space"], source=str(run_file))
-            f = dict(d["fitness"])
-            f["weights"] = tuple((k, float(v)) for k, v in f["weights"].items())
-            for k in ("x0", "perturb_fields", "x0_spread"):
-                f[k] = tuple(f[k])
-            fcfg = FitnessConfig(**f)
-            problem = Problem(loop, space, plant, fcfg, preset_name=d["preset"])
-            method = run["method"]
-            ga_cfg = GAConfig(**run["ga"]) if run["ga"] else GAConfig()
-            grad_cfg = GradConfig()
-            if run["grad"]:
-                g = dict(run["grad"])
-                grad_cfg = GradConfig(**{**g, "surrogate": Surrogate(**g["surrogate"])})
-            return problem, method, ga_cfg, grad_cfg, run["seed"], run["chunk"], Path(args.resume), True
+            except (json.JSONDecodeError, UnicodeDecodeError) as e:
+                raise CliError(f"--resume: {str(run_file)!r} is not valid JSON ({e}); start a new run") from None
+            try:
+                return _resume_settings(run, run_file, args)
+            except (KeyError, TypeError, AttributeError, IndexError, ValueError) as e:
+                raise CliError(f"--resume: {str(run_file)!r} is not a complete tuning run file "
+                               f"({type(e).__name__}: {e}); start a new run") from None  # fmt: skip
+
 
         if args.params is not None:
             plant, preset_name = load_params(args.params), None
@@ -205,7 +227,7 @@ def _resolve(args):
             preset_name = args.preset or TUNE_DEFAULT_PRESET
             plant = preset(preset_name)
         controller = args.controller or "pd+lqr"
-        config = load_config(args.config) if args.config else None
+        config, run_table = split_run_table(load_config(args.config), args.config) if args.config else (None, {})
         loop = build(controller, plant, config, preset_name=preset_name, source=args.config or "config")
         if args.space is not None:
             space = load_space(args.space)
@@ -216,6 +238,10 @@ def _resolve(args):
         kw = {k: v for k, v in given.items() if v is not None}
         if args.x0 is not None:
             kw["x0"] = tuple(floats(args.x0, 4, "--x0"))
+        elif "x0" in run_table:  # a tuned closed_loop.toml: start where that run started
+            kw["x0"] = tuple(float(v) for v in run_table["x0"])
+        if args.duration is None and "duration" in run_table:
+            kw["duration"] = float(run_table["duration"])
         if args.dist is not None:
             if (args.robust or 1) < 2:
                 raise CliError("--dist needs --robust M (M >= 2 plants drawn from it)")
@@ -264,23 +290,27 @@ def run(args) -> int:
         enable_compilation_cache()
     from tuning.runner import TuneError, tune
 
+    from ..io import OutputDir, atomic_write_text
+
     problem, method, ga_cfg, grad_cfg, seed, chunk, out, resume = _resolve(args)
+    path = recording_path(args)  # every output path is checked before any work
     total = ga_cfg.generations if method == "ga" else grad_cfg.steps
     bar = _Bar(total, "generation" if method == "ga" else "step")
-    try:
-        res = tune(problem, method=method, ga=ga_cfg, grad=grad_cfg, seed=seed, chunk=chunk, progress_fn=bar,
-                   out_dir=out, resume=resume)  # fmt: skip
-    except TuneError as e:
-        raise CliError(str(e)) from None
-    except KeyboardInterrupt:
-        done = (out / "checkpoint.npz").exists()
-        print(f"\nripjax: interrupted; {'continue with: ripjax tune --resume ' + str(out) if done else 'no chunk finished'}",
-              file=sys.stderr)  # fmt: skip
-        return 130
-    wall = process_age()
-    res["timing"]["command_wall_s"] = wall
-    (out / "result.json").write_text(json.dumps(res, indent=2))
-    path = recording_path(args)
+    guard = OutputDir(out, "tune", what="--resume" if resume else "--out")
+    with guard.claim(overwrite=args.overwrite, resume=resume):
+        try:
+            res = tune(problem, method=method, ga=ga_cfg, grad=grad_cfg, seed=seed, chunk=chunk, progress_fn=bar,
+                       out_dir=out, resume=resume)  # fmt: skip
+        except TuneError as e:
+            raise CliError(str(e)) from None
+        except KeyboardInterrupt:
+            done = (out / "checkpoint.npz").exists()
+            print(f"\nripjax: interrupted; {'continue with: ripjax tune --resume ' + str(out) if done else 'no chunk finished'}",
+                  file=sys.stderr)  # fmt: skip
+            return 130
+        wall = process_age()
+        res["timing"]["command_wall_s"] = wall
+        atomic_write_text(out / "result.json", json.dumps(res, indent=2))
     if path is not None:  # a recording of the output folder, as ``ripjax viz OUT`` makes it
         ns = argparse.Namespace(source=str(out), out=str(path), e_ref=None, spawn=args.spawn, preset=args.preset,
                                 params=args.params)  # fmt: skip
@@ -300,8 +330,15 @@ def run(args) -> int:
     sw = ex["swingup_time"]
     print(f"best fitness {res['best_fitness']:.6g} (exact float64: {ex['fitness']:.6g}); IAE alpha {ex['iae_alpha']:.6g}; "
           f"success rate {ex['success_rate']:.3g}; swing-up time {'none' if sw is None else f'{sw:.3g} s'}")  # fmt: skip
-    print(f"{res['rollouts']} rollouts ({res['rollout_steps']:.3g} RK4 steps): compute {t['compute_s']:.3f} s "
+    resumed = " (this command; the run before the resume is in result.json)" if res.get("resumed") else ""
+    print(f"{res['rollouts']} rollouts ({res['rollout_steps']:.3g} RK4 steps): compute {t['compute_s_this_process']:.3f} s "
           f"excluding compilation ({t['rollout_steps_per_s'] / 1e6:.1f} M steps/s), compile {t['compile_s_this_process']:.2f} s, "
-          f"whole command {wall:.2f} s")  # fmt: skip
+          f"whole command {wall:.2f} s{resumed}")  # fmt: skip
+    if ex["success_rate"] == 0:
+        hint = ("the gradient tuner follows a smooth surrogate from its starts and rarely finds a swing-up on its own; "
+                "try --method ga, or refine a GA result") if method == "grad" else \
+            "more generations (--gens), a larger population (--pop) or a wider --space may find one"  # fmt: skip
+        print(f"hint: no tuned rollout succeeded (upright at the end); {hint}")
+    print(f"replay: ripjax simulate --config {out}/closed_loop.toml")
     print(f"results in {out}/result.json")
     return 0

@@ -57,6 +57,7 @@ from ..params import PlantParams
 from ..engine import Metrics, simulate
 from ..sensors import Sensor
 from .summary import OnlineSummary, jsonable
+from ..io import atomic_write_text
 from .writer import SampleWriter, have_pyarrow
 
 __all__ = ["run_sweep", "default_x0", "plan_chunks", "METRIC_COLUMNS", "THESIS_TILT"]
@@ -408,5 +409,5 @@ def run_sweep(
 
             sensitivity_plot(res, outp / "sensitivity.png")
             res["files"]["sensitivity_plot"] = "sensitivity.png"
-        (outp / "summary.json").write_text(json.dumps(res, indent=1))
+        atomic_write_text(outp / "summary.json", json.dumps(res, indent=1))
     return res

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import csv
 import io
+import os
 from pathlib import Path
 from typing import Mapping
 
@@ -43,6 +44,9 @@ class SampleWriter:
         self.fmt = fmt
         self.path = Path(directory) / f"samples.{fmt}"
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        # rows go to a hidden partial file, renamed onto ``path`` by :meth:`close`: a crash
+        # or a kill never leaves a half-written samples file under its real name
+        self.partial = self.path.with_name(f".{self.path.name}.partial")
         self._pq = None
         self._buf: list[dict] = []
         self._buf_rows = 0
@@ -73,13 +77,13 @@ class SampleWriter:
         cols = {c: np.concatenate([b[c] for b in self._buf]) for c in self._cols}
         table = pa.table({c: pa.array(v) for c, v in cols.items()})
         if self._pq is None:
-            self._pq = pq.ParquetWriter(self.path, table.schema)
+            self._pq = pq.ParquetWriter(self.partial, table.schema)
         self._pq.write_table(table)
         self._buf, self._buf_rows = [], 0
 
     def _write_csv(self, rows, n) -> None:
         if self._csv is None:
-            self._csv = open(self.path, "w", newline="")
+            self._csv = open(self.partial, "w", newline="")
             csv.writer(self._csv).writerow(self._cols)
         text = []
         for c in self._cols:
@@ -107,8 +111,12 @@ class SampleWriter:
                 self._pq.close()
                 self._pq = None
         elif self._csv is not None:
+            self._csv.flush()
+            os.fsync(self._csv.fileno())
             self._csv.close()
             self._csv = None
+        if self.partial.exists():
+            os.replace(self.partial, self.path)
 
 
 def read_samples(path: str | Path) -> dict[str, np.ndarray]:

@@ -154,7 +154,9 @@ def save_npz(path, traj, *, metrics: Mapping | None = None, **meta) -> None:
     tr = as_trajectory(traj)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(
+    from ..io import atomic_savez
+
+    atomic_savez(
         path,
         t=tr.t,
         x=tr.x,
