@@ -339,3 +339,47 @@ def test_14_a_failed_gradient_tune_ends_with_a_hint(capsys, tmp_path):
                          "--no-cache", "--out", tmp_path / "g")  # fmt: skip
     assert rc == 0, err
     assert "success rate 0" in text and "hint:" in text and "--method ga" in text
+
+
+# ---------------------------------------------------------------- 3: resumable sweeps
+
+
+def _stable(summary: dict) -> dict:
+    """A summary without what differs between two runs of the same sweep (wall times, the start time)."""
+    s = {k: v for k, v in summary.items() if k not in ("timing",)}
+    s["setup"] = {k: v for k, v in s["setup"].items() if k != "started"}
+    return s
+
+
+def test_3_ctrl_c_in_a_sweep_exits_130_writes_what_finished_and_resumes_bitwise(capsys, tmp_path, monkeypatch):
+    import ripjax.cli.sweep as cs
+
+    argv = [*SWEEP, "--controller", "lqg", "--n", "300", "--chunk", "1", "--duration", "1.5"]  # chunks of 64 per device
+    ref = tmp_path / "ref"
+    assert _run(capsys, *argv, "--out", ref)[0] == 0
+    want = json.loads((ref / "summary.json").read_text())
+
+    class Stop:  # the progress bar: Ctrl-C after the second chunk
+        def __init__(self):
+            self.calls = 0
+
+        def __call__(self, done, total, elapsed):
+            self.calls += 1
+            if self.calls == 2:
+                raise KeyboardInterrupt
+
+    monkeypatch.setattr(cs, "_Bar", Stop)
+    out = tmp_path / "run"
+    rc, _, err = _run(capsys, *[a for a in argv if a != "--no-progress"], "--out", out)
+    assert rc == 130 and "Traceback" not in err and f"ripjax sweep --resume {out}" in err
+    part = json.loads((out / "summary.json").read_text())
+    assert part["interrupted"] is True and 0 < part["done"] < 300 and part["accepted"] == part["done"]
+    assert not (out / "samples.csv").exists()  # no partial samples file under its real name
+    rc, _, err = _run(capsys, "sweep", "--resume", out, "--no-progress")
+    assert rc == 0, err
+    got = json.loads((out / "summary.json").read_text())
+    assert _stable(got) == _stable(want)
+    assert (out / "samples.csv").read_bytes() == (ref / "samples.csv").read_bytes()
+    assert not (out / ".chunks").exists()
+    rc, _, err = _run(capsys, "sweep", "--resume", out, "--n", "41")
+    _one_line_error(rc, err, "--resume", "drop --n")

@@ -53,6 +53,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, metavar="DIR",
                    help="write summary.json, samples.*, sensitivity.png here (an empty or new folder; see --overwrite)")
     p.add_argument("--overwrite", action="store_true", help="replace the files of a run already in --out")
+    p.add_argument("--resume", default=None, metavar="DIR",
+                   help="continue the interrupted sweep in DIR with its own settings (same final summary)")
     p.add_argument("--duration", type=positive_float("--duration"), default=5.0, metavar="S",
                    help="simulated time per rollout [s] (default 5)")
     p.add_argument("--dt", type=positive_float("--dt"), default=1e-3, metavar="S",
@@ -122,9 +124,40 @@ def _start_jax(args) -> None:
         )
 
 
+# options that define a sweep; --resume takes them from DIR/sweep.json
+_RUN_OPTIONS = ("preset", "params", "controller", "config", "dist", "dist_preset", "n", "chunk", "seed", "out",
+                "duration", "dt", "dtype", "format", "bins", "worst", "no_plot", "no_trajectories", "devices")  # fmt: skip
+RUN_FILE = "sweep.json"
+
+
+def _resume_args(args) -> None:
+    """Fill ``args`` from the sweep stored in ``args.resume``; refuse run options given with it."""
+    import argparse
+
+    defaults = vars(add_parser(argparse.ArgumentParser().add_subparsers()).parse_args([]))
+    given = [o for o in _RUN_OPTIONS if getattr(args, o) != defaults[o]]
+    if given:
+        raise CliError(f"--resume DIR continues the sweep stored in DIR with its own settings; drop "
+                       f"--{given[0].replace('_', '-')}")  # fmt: skip
+    f = Path(args.resume) / RUN_FILE
+    try:
+        stored = json.loads(f.read_text())
+    except OSError:
+        raise CliError(f"--resume: {args.resume!r} has no {RUN_FILE} (not a sweep folder)") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CliError(f"--resume: {str(f)!r} is not valid JSON ({e})") from None
+    if not isinstance(stored, dict) or set(stored) != set(_RUN_OPTIONS):
+        raise CliError(f"--resume: {str(f)!r} does not hold a sweep's settings")
+    for k, v in stored.items():
+        setattr(args, k, v)
+    args.out = args.resume
+
+
 def run(args) -> int:
     from ..distributions import DistributionError, dist_preset, dist_preset_text, load_dist
 
+    if args.resume is not None:
+        _resume_args(args)
     try:
         if args.print_dist:
             print(dist_preset_text(args.print_dist), end="")
@@ -162,7 +195,11 @@ def run(args) -> int:
         raise CliError(str(e)) from None
     guard = None
     if args.out is not None and (args.process_id or 0) == 0:
-        guard = OutputDir(args.out, "sweep").claim(overwrite=args.overwrite)
+        resume = args.resume is not None
+        guard = OutputDir(args.out, "sweep", what="--resume" if resume else "--out").claim(overwrite=args.overwrite,
+                                                                                            resume=resume)  # fmt: skip
+        if not resume:
+            atomic_write_text(Path(args.out) / RUN_FILE, json.dumps({o: getattr(args, o) for o in _RUN_OPTIONS}))
     try:
         return _run(args, model, cl, dist, rec_path, run_sweep)
     finally:
@@ -195,6 +232,7 @@ def _check_horizon(args) -> None:
 
 def _run(args, model, cl, dist, rec_path, run_sweep) -> int:
     from ..distributions import DistributionError
+    from ..sweep import SweepInterrupted
 
     try:
         res = run_sweep(
@@ -204,7 +242,13 @@ def _run(args, model, cl, dist, rec_path, run_sweep) -> int:
             meta={"preset": preset_name(args), "params_file": args.params, "config_file": args.config,
                   "dist_file": args.dist, "dist_preset": args.dist_preset,
                   "started": time.strftime("%Y-%m-%dT%H:%M:%S")},
+            resume=args.resume is not None,
         )  # fmt: skip
+    except SweepInterrupted as e:
+        where = (f"the summary of those is in {args.out}/summary.json; continue with: ripjax sweep --resume {args.out}"
+                 if args.out else "nothing was written (no --out)")  # fmt: skip
+        print(f"\nripjax: interrupted after {e.done} of {e.n} samples; {where}", file=sys.stderr)
+        return 130
     except (DistributionError, ValueError) as e:
         raise CliError(str(e)) from None
     if res is None:  # not process 0

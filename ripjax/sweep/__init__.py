@@ -16,10 +16,10 @@ numbers are in ``docs/sweeps.md``.
 """
 
 from .replay import replay_samples, save_best_median_worst
-from .runner import METRIC_COLUMNS, default_x0, plan_chunks, run_sweep
+from .runner import METRIC_COLUMNS, SweepInterrupted, default_x0, plan_chunks, run_sweep
 from .stats import wilson
 from .summary import OnlineSummary
 from .writer import SampleWriter, read_samples
 
-__all__ = ["run_sweep", "replay_samples", "save_best_median_worst", "default_x0", "plan_chunks", "METRIC_COLUMNS",
+__all__ = ["run_sweep", "SweepInterrupted", "replay_samples", "save_best_median_worst", "default_x0", "plan_chunks", "METRIC_COLUMNS",
            "wilson", "OnlineSummary", "SampleWriter", "read_samples"]  # fmt: skip

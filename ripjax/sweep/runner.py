@@ -57,7 +57,7 @@ from ..params import PlantParams
 from ..engine import Metrics, simulate
 from ..sensors import Sensor
 from .summary import OnlineSummary, jsonable
-from ..io import atomic_write_text
+from ..io import atomic_savez, atomic_write_text
 from .writer import SampleWriter, have_pyarrow
 
 __all__ = ["run_sweep", "default_x0", "plan_chunks", "METRIC_COLUMNS", "THESIS_TILT"]
@@ -257,6 +257,7 @@ def run_sweep(
     plot: bool = True,
     block: int = BLOCK,
     meta: dict | None = None,
+    resume: bool = False,
 ) -> dict | None:
     """Run a Monte Carlo sweep of ``closed_loop`` (built on the nominal ``model``) over
     ``dist`` and return the summary (see ``docs/sweeps.md``); None on processes other than 0.
@@ -270,6 +271,16 @@ def run_sweep(
     ended). ``devices``: the local devices to shard over (default all). ``bins``,
     ``worst``, ``fit_samples``: sensitivity bins per entry, worst samples kept, samples for
     the logistic regression. ``block``: most samples a device simulates at once.
+
+    Checkpoints and resume. With ``out`` (one process), every finished chunk's rows are
+    also written, atomically, to ``out/.chunks/chunk-NNNNNN.npz`` (with the fingerprint of
+    the settings); ``resume=True`` feeds the chunks found there, in order, to a fresh
+    summary and sample file and computes only the rest: the final summary equals an
+    uninterrupted run's (timing aside), bit for bit, since the same rows reach the same
+    updates in the same order. ``KeyboardInterrupt`` during the chunks writes
+    ``summary.json`` of the chunks that finished (``"interrupted": true``) and raises
+    :class:`SweepInterrupted`; the samples file is only put in place when the sweep ends.
+    The checkpoint folder is removed when the sweep finishes.
     """
     t_start = time.perf_counter()
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
@@ -314,6 +325,22 @@ def run_sweep(
         summary = OnlineSummary(spec, bins=bins, worst=worst, fit_samples=fit_samples)
         if out is not None:
             writer = SampleWriter(out, fmt)
+    ck_dir = Path(out) / CHUNK_DIR if out is not None and n_proc == 1 else None
+    if resume and ck_dir is None:
+        raise ValueError("resume needs out (the folder of the interrupted sweep) and a single process")
+    fp = _fingerprint({"controller": closed_loop.name, "n": n, "seed": seed, "chunk_len": chunk_len, "dtype": dtype,
+                       "duration": duration, "dt": dt, "nominal": [float(v) for v in spec.base],
+                       "dist": spec.describe(), "fmt": fmt, "bins": bins, "worst": worst, "fit_samples": fit_samples,
+                       "gains": [np.asarray(v).tolist() for v in jax.tree_util.tree_leaves(closed_loop.gains)]})  # fmt: skip
+    done, start = 0, 0
+    if ck_dir is not None:
+        if resume:
+            start, done = _replay_chunks(ck_dir, fp, n_chunks, chunk_len, n, summary, writer)
+        else:
+            import shutil
+
+            shutil.rmtree(ck_dir, ignore_errors=True)
+        ck_dir.mkdir(exist_ok=True)
 
     def dispatch(r):
         """Start chunk ``r * n_proc + pid`` on every local device (asynchronously)."""
@@ -331,35 +358,51 @@ def run_sweep(
         host = [jax.tree_util.tree_map(lambda v: np.asarray(v).reshape((-1,) + v.shape[2:]), p) for p in parts]
         return jax.tree_util.tree_map(lambda *v: np.concatenate(v), *host)
 
-    done = 0
     pool = ThreadPoolExecutor(max_workers=len(devs), thread_name_prefix="sweep-device")
     ru0 = resource.getrusage(resource.RUSAGE_SELF)
     t_run = time.perf_counter()
-    pending = dispatch(0)
-    for r in range(n_rounds):
-        current = pending
-        if r + 1 < n_rounds:
-            pending = dispatch(r + 1)  # runs while this round is written and reduced
-        local = fetch(current)
-        if n_proc > 1:
-            gathered = mh.process_allgather(local)
-            parts = [jax.tree_util.tree_map(lambda v, q=q: v[q], gathered) for q in range(n_proc)]
-        else:
-            parts = [local]
-        if pid == 0:
-            for q, part in enumerate(parts):
-                c = r * n_proc + q
-                if c >= n_chunks:
-                    continue
-                first = c * chunk_len
-                valid = min(chunk_len, n - first)
-                rows = _rows(part, spec, first, valid)
-                summary.update(rows)
-                if writer is not None:
-                    writer.write({k: v for k, v in rows.items() if k != "rejected_code"})
-                done += valid
-            if progress is not None:
-                progress(done, n, time.perf_counter() - t_run)
+    try:
+        pending = dispatch(start) if start < n_rounds else None
+        for r in range(start, n_rounds):
+            current = pending
+            if r + 1 < n_rounds:
+                pending = dispatch(r + 1)  # runs while this round is written and reduced
+            local = fetch(current)
+            if n_proc > 1:
+                gathered = mh.process_allgather(local)
+                parts = [jax.tree_util.tree_map(lambda v, q=q: v[q], gathered) for q in range(n_proc)]
+            else:
+                parts = [local]
+            if pid == 0:
+                for q, part in enumerate(parts):
+                    c = r * n_proc + q
+                    if c >= n_chunks:
+                        continue
+                    first = c * chunk_len
+                    valid = min(chunk_len, n - first)
+                    rows = _rows(part, spec, first, valid)
+                    if ck_dir is not None:
+                        atomic_savez(ck_dir / f"chunk-{c:06d}.npz", fingerprint=np.array(fp), **rows)
+                    summary.update(rows)
+                    if writer is not None:
+                        writer.write({k: v for k, v in rows.items() if k != "rejected_code"})
+                    done += valid
+                if progress is not None:
+                    progress(done, n, time.perf_counter() - t_run)
+    except KeyboardInterrupt:
+        pool.shutdown(wait=False, cancel_futures=True)
+        if writer is not None:
+            writer.abandon()
+        partial = None
+        if pid == 0 and out is not None:
+            try:
+                partial = summary.result()
+            except Exception:  # nothing finished yet
+                partial = {}
+            partial = jsonable({**partial, "interrupted": True, "done": done, "n": n,
+                                "resume": "ripjax sweep --resume " + str(out)})  # fmt: skip
+            atomic_write_text(Path(out) / "summary.json", json.dumps(partial, indent=1))
+        raise SweepInterrupted(done, n, partial) from None
     run_s = time.perf_counter() - t_run
     pool.shutdown()
     ru1 = resource.getrusage(resource.RUSAGE_SELF)
@@ -410,4 +453,55 @@ def run_sweep(
             sensitivity_plot(res, outp / "sensitivity.png")
             res["files"]["sensitivity_plot"] = "sensitivity.png"
         atomic_write_text(outp / "summary.json", json.dumps(res, indent=1))
+    if ck_dir is not None:
+        import shutil
+
+        shutil.rmtree(ck_dir, ignore_errors=True)
     return res
+
+
+CHUNK_DIR = ".chunks"
+
+
+class SweepInterrupted(KeyboardInterrupt):
+    """A sweep stopped by Ctrl-C: ``done`` of ``n`` samples finished; ``summary``: what
+    was written to ``summary.json`` for them (None without ``out``)."""
+
+    def __init__(self, done: int, n: int, summary: dict | None):
+        super().__init__(f"sweep interrupted after {done} of {n} samples")
+        self.done, self.n, self.summary = done, n, summary
+
+
+def _fingerprint(d: dict) -> str:
+    import hashlib
+
+    return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _replay_chunks(ck_dir: Path, fp: str, n_chunks: int, chunk_len: int, n: int, summary, writer) -> tuple[int, int]:
+    """Feed the checkpointed chunks ``0, 1, ...`` of ``ck_dir`` to ``summary`` and
+    ``writer``; returns (first chunk to compute, samples done). A chunk made with other
+    settings is refused; an unreadable one (it cannot be half-written: writes are atomic)
+    ends the replay there and is recomputed."""
+    c, done = 0, 0
+    while c < n_chunks:
+        f = ck_dir / f"chunk-{c:06d}.npz"
+        if not f.is_file():
+            break
+        try:
+            with np.load(f, allow_pickle=False) as d:
+                rows = {k: d[k] for k in d.files}
+        except Exception:
+            break
+        if str(rows.pop("fingerprint", "")) != fp:
+            raise ValueError(f"resume: the checkpoint {str(f)!r} was made with other settings (controller, plant, "
+                             "distribution, n, seed, chunk, duration, dt, dtype or devices differ)")  # fmt: skip
+        valid = min(chunk_len, n - c * chunk_len)
+        if len(rows.get("index", ())) != valid:
+            break
+        summary.update(rows)
+        if writer is not None:
+            writer.write({k: v for k, v in rows.items() if k != "rejected_code"})
+        done += valid
+        c += 1
+    return c, done

@@ -104,6 +104,19 @@ class SampleWriter:
             out.write("\n")
         self._csv.write(out.getvalue())
 
+    def abandon(self) -> None:
+        """Stop writing and remove the partial file (an interrupted sweep: no samples file)."""
+        import contextlib
+
+        for h in (self._pq, self._csv):
+            if h is not None:
+                with contextlib.suppress(Exception):
+                    h.close()
+        self._pq = self._csv = None
+        self._buf, self._buf_rows = [], 0
+        with contextlib.suppress(OSError):
+            self.partial.unlink()
+
     def close(self) -> None:
         if self.fmt == "parquet":
             self._flush()
