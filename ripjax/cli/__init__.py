@@ -12,6 +12,7 @@ arguments exit with status 2 and a one-line ``ripjax: error: ...`` message namin
 from __future__ import annotations
 
 import importlib
+import os
 import re
 import sys
 from typing import Sequence
@@ -72,4 +73,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return parser.print_help() or 0  # print_help returns None
         return args.func(args)
 
-    return run_reporting_errors(parse_and_run, argv)
+    rc = run_reporting_errors(parse_and_run, argv)
+    if rc == 130 and argv is None:  # the command itself after Ctrl-C: exit now, without waiting for (or crashing
+        sys.stdout.flush()  # in) JAX's compile and device threads at interpreter shutdown
+        sys.stderr.flush()
+        os._exit(130)
+    return rc

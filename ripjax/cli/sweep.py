@@ -202,6 +202,10 @@ def run(args) -> int:
             atomic_write_text(Path(args.out) / RUN_FILE, json.dumps({o: getattr(args, o) for o in _RUN_OPTIONS}))
     try:
         return _run(args, model, cl, dist, rec_path, run_sweep)
+    except KeyboardInterrupt:  # before the first chunk (compiling) or after the last (trajectories)
+        hint = f"continue with: ripjax sweep --resume {args.out}" if args.out else "nothing was written (no --out)"
+        print(f"\nripjax: interrupted; {hint}", file=sys.stderr)
+        return 130
     finally:
         if guard is not None:
             guard.release()

@@ -299,8 +299,10 @@ def run(args) -> int:
     guard = OutputDir(out, "tune", what="--resume" if resume else "--out")
     with guard.claim(overwrite=args.overwrite, resume=resume):
         try:
+            # a run stopped before its first checkpoint starts again from the beginning (same settings)
+            from_ckpt = resume and (out / "checkpoint.npz").exists()
             res = tune(problem, method=method, ga=ga_cfg, grad=grad_cfg, seed=seed, chunk=chunk, progress_fn=bar,
-                       out_dir=out, resume=resume)  # fmt: skip
+                       out_dir=out, resume=from_ckpt)  # fmt: skip
         except TuneError as e:
             raise CliError(str(e)) from None
         except KeyboardInterrupt:

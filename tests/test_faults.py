@@ -1,0 +1,143 @@
+"""Fault test (issue 11): ``ripjax sweep`` and ``ripjax tune`` killed with SIGINT and SIGKILL
+at random moments; every resume ends with results identical to an uninterrupted run, no
+file is ever left half-written, and Ctrl-C never shows a traceback.
+
+Each kill is a child process (tiny runs); the resumes run in this process (compiled once).
+``RIPJAX_FAULT_KILLS`` sets the kills per signal and command (default 2 here, so that the
+suite stays fast; the issue's check is ``RIPJAX_FAULT_KILLS=10``).
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ripjax.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+KILLS = int(os.environ.get("RIPJAX_FAULT_KILLS", "2"))
+SWEEP = ["sweep", "--controller", "lqg", "--n", "640", "--chunk", "1", "--duration", "1.5", "--no-progress",
+         "--no-plot", "--no-trajectories", "--format", "csv"]  # fmt: skip
+TUNE = ["tune", "--pop", "8", "--gens", "8", "--chunk", "1", "--duration", "0.5", "--json"]
+
+
+def _env():
+    import jax
+
+    n = len(jax.local_devices())  # the children get this process's device count (same chunks)
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f)
+    return {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu",
+            "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count={n}".strip()}  # fmt: skip
+
+
+def _child(argv, env):
+    return subprocess.Popen([sys.executable, "-m", "ripjax.cli", *argv], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+
+
+def _no_half_written_file(folder: Path):
+    """Every file under its real name reads back whole; leftovers are hidden temporaries."""
+    for f in folder.iterdir():
+        if f.name.startswith("."):
+            assert f.name in (".ripjax-run", ".ripjax.lock", ".chunks") or f.name.endswith((".tmp", ".partial")), f
+            continue
+        if f.suffix == ".json":
+            json.loads(f.read_text())
+        elif f.suffix == ".npz":
+            with np.load(f, allow_pickle=False) as d:
+                [d[k] for k in d.files]
+        elif f.suffix == ".toml":
+            tomllib.loads(f.read_text())
+        elif f.name == "samples.csv":  # only put in place by a finished sweep
+            assert not json.loads((folder / "summary.json").read_text()).get("interrupted")
+    ck = folder / ".chunks"
+    if ck.is_dir():
+        for f in ck.iterdir():
+            if not f.name.endswith(".tmp"):
+                with np.load(f, allow_pickle=False) as d:
+                    [d[k] for k in d.files]
+
+
+def _stable_sweep(s: dict) -> dict:
+    s = {k: v for k, v in s.items() if k != "timing"}
+    s["setup"] = {k: v for k, v in s["setup"].items() if k != "started"}
+    return s
+
+
+def _stable_tune(r: dict) -> dict:
+    return {k: r[k] for k in ("best", "best_normalized", "best_fitness", "best_exact", "history", "rollouts")}
+
+
+def _kill_and_resume(tmp_path, capsys, argv, resume_argv, reference, read, stable, seed):
+    env = _env()
+    t = time.perf_counter()
+    p = _child([*argv, "--out", str(tmp_path / "whole")], env)
+    _, err = p.communicate(timeout=300)
+    whole_s = time.perf_counter() - t
+    assert p.returncode == 0, err
+    assert stable(read(tmp_path / "whole")) == reference  # another process, the same result
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import ripjax.cli"], env=env, check=True)
+    import_s = time.perf_counter() - t
+    rng = np.random.default_rng(seed)
+    counts = {"interrupted": 0, "finished_first": 0}
+    for i, sig in enumerate([signal.SIGINT] * KILLS + [signal.SIGKILL] * KILLS):
+        out = tmp_path / f"k{i}"
+        p = _child([*argv, "--out", str(out)], env)
+        time.sleep(rng.uniform(import_s, 1.1 * whole_s))
+        p.send_signal(sig)
+        _, err = p.communicate(timeout=300)
+        if sig == signal.SIGINT:
+            if p.returncode == -signal.SIGINT:  # only at interpreter shutdown, after the command's work is done
+                assert stable(read(out)) == reference
+            else:
+                assert p.returncode in (0, 130), err
+            assert "Traceback" not in err, err
+            if p.returncode == 130 and (out / "run.json").exists() | (out / "sweep.json").exists():
+                assert "--resume" in err or "no chunk finished" in err, err
+        counts["interrupted" if p.returncode != 0 else "finished_first"] += 1
+        if not ((out / "run.json").exists() or (out / "sweep.json").exists()):
+            continue  # killed before it wrote its settings: nothing computed, nothing to resume
+        _no_half_written_file(out)
+        rc = main([*resume_argv, str(out)])
+        err = capsys.readouterr().err
+        assert rc == 0, err
+        assert stable(read(out)) == reference, (i, sig)
+        _no_half_written_file(out)
+    return counts
+
+
+def test_sweep_killed_at_random_moments_resumes_to_the_same_summary(tmp_path, capsys):
+    ref = tmp_path / "ref"
+    assert main([*SWEEP, "--out", str(ref)]) == 0
+    capsys.readouterr()
+
+    def read(d):
+        return json.loads((d / "summary.json").read_text())
+
+    want = _stable_sweep(read(ref))
+    counts = _kill_and_resume(tmp_path, capsys, SWEEP, ["sweep", "--no-progress", "--resume"], want, read,
+                              _stable_sweep, seed=11)  # fmt: skip
+    print(f"fault test: {counts}")
+    assert counts["interrupted"] >= 1
+
+
+def test_tune_killed_at_random_moments_resumes_to_the_same_result(tmp_path, capsys):
+    ref = tmp_path / "ref"
+    assert main([*TUNE, "--out", str(ref)]) == 0
+    capsys.readouterr()
+
+    def read(d):
+        return json.loads((d / "result.json").read_text())
+
+    want = _stable_tune(read(ref))
+    counts = _kill_and_resume(tmp_path, capsys, TUNE, ["tune", "--resume"], want, read, _stable_tune, seed=12)
+    print(f"fault test: {counts}")
+    assert counts["interrupted"] >= 1
