@@ -95,10 +95,9 @@ def _kill_and_resume(tmp_path, capsys, argv, resume_argv, reference, read, stabl
         p.send_signal(sig)
         _, err = p.communicate(timeout=300)
         if sig == signal.SIGINT:
-            if p.returncode == -signal.SIGINT:  # only at interpreter shutdown, after the command's work is done
-                assert stable(read(out)) == reference
-            else:
-                assert p.returncode in (0, 130), err
+            # -SIGINT: the signal came before Python installs its handler (start-up under load) or after
+            # the command returned (shutdown); either way no traceback, and the resume below must agree
+            assert p.returncode in (0, 130, -signal.SIGINT), err
             assert "Traceback" not in err, err
             if p.returncode == 130 and (out / "run.json").exists() | (out / "sweep.json").exists():
                 assert "--resume" in err or "no chunk finished" in err, err

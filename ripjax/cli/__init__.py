@@ -73,6 +73,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return parser.print_help() or 0  # print_help returns None
         return args.func(args)
 
+    if argv is None:
+        from ._common import install_interrupt_handling
+
+        install_interrupt_handling()
     rc = run_reporting_errors(parse_and_run, argv)
     if rc == 130 and argv is None:  # the command itself after Ctrl-C: exit now, without waiting for (or crashing
         sys.stdout.flush()  # in) JAX's compile and device threads at interpreter shutdown

@@ -424,3 +424,38 @@ def fmt_bytes(b: float) -> str:
             return f"{b:.3g} {unit}"
         b /= 1024
     return f"{b:.3g} TB"
+
+
+# ------------------------------------------------------------------ Ctrl-C
+
+_INTERRUPTED = [False]
+
+
+def install_interrupt_handling() -> None:
+    """For the command itself (not for ``main([...])`` in tests): Ctrl-C raises
+    ``KeyboardInterrupt`` as usual and is also remembered, so that one that lands where
+    Python swallows exceptions (a garbage-collector callback of JAX: "Exception ignored
+    in ...") is still honoured at the next progress report (:func:`check_interrupt`)
+    instead of being printed as a traceback and lost."""
+    import signal
+
+    def handler(signum, frame):
+        _INTERRUPTED[0] = True
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, handler)
+    previous = sys.unraisablehook
+
+    def hook(u):
+        if isinstance(u.exc_value, KeyboardInterrupt):
+            _INTERRUPTED[0] = True
+            return
+        previous(u)
+
+    sys.unraisablehook = hook
+
+
+def check_interrupt() -> None:
+    """Raise ``KeyboardInterrupt`` if a Ctrl-C was swallowed since (see above)."""
+    if _INTERRUPTED[0]:
+        raise KeyboardInterrupt

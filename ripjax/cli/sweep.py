@@ -30,7 +30,7 @@ import warnings
 from pathlib import Path
 
 from ..io import atomic_write_text
-from ._common import (CliError, add_plant_args, add_recording_args, closed_loop, int_at_least, plant, positive_float,
+from ._common import (CliError, add_plant_args, check_interrupt, add_recording_args, closed_loop, int_at_least, plant, positive_float,
                       preset_name, recording_path, sweep_sample)  # fmt: skip
 
 
@@ -87,6 +87,7 @@ class _Bar:
         self.last = -1.0
 
     def __call__(self, done: int, total: int, elapsed: float) -> None:
+        check_interrupt()  # a Ctrl-C that Python swallowed (see ripjax.cli._common)
         frac = done / total
         if not self.tty and frac < 1 and frac - self.last < 0.1:
             return  # a log file gets a line every 10 %
@@ -100,6 +101,10 @@ class _Bar:
         if self.tty and done >= total:
             self.stream.write("\n")
         self.stream.flush()
+
+
+def _no_bar(done: int, total: int, elapsed: float) -> None:
+    check_interrupt()
 
 
 def _start_jax(args) -> None:
@@ -241,7 +246,7 @@ def _run(args, model, cl, dist, rec_path, run_sweep) -> int:
     try:
         res = run_sweep(
             cl, model, dist, n=args.n, chunk=args.chunk, seed=args.seed, duration=args.duration, dt=args.dt,
-            dtype=args.dtype, out=args.out, fmt=args.format, progress=None if args.no_progress else _Bar(),
+            dtype=args.dtype, out=args.out, fmt=args.format, progress=_no_bar if args.no_progress else _Bar(),
             bins=args.bins, worst=args.worst, plot=not args.no_plot,
             meta={"preset": preset_name(args), "params_file": args.params, "config_file": args.config,
                   "dist_file": args.dist, "dist_preset": args.dist_preset,

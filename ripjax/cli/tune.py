@@ -31,7 +31,7 @@ import time
 import warnings
 from pathlib import Path
 
-from ._common import (CliError, add_recording_args, float_in, floats, int_at_least, recording_path, record_source,
+from ._common import (CliError, add_recording_args, check_interrupt, float_in, floats, int_at_least, recording_path, record_source,
                       split_run_table)  # fmt: skip
 
 TUNE_DEFAULT_PRESET = "rotpen"
@@ -148,6 +148,7 @@ class _Bar:
         self.on = bool(getattr(self.stream, "isatty", lambda: False)())
 
     def __call__(self, gen: int, m: dict) -> None:
+        check_interrupt()  # a Ctrl-C that Python swallowed (see ripjax.cli._common)
         if not self.on:
             return
         w = 24
