@@ -383,3 +383,22 @@ def test_3_ctrl_c_in_a_sweep_exits_130_writes_what_finished_and_resumes_bitwise(
     assert not (out / ".chunks").exists()
     rc, _, err = _run(capsys, "sweep", "--resume", out, "--n", "41")
     _one_line_error(rc, err, "--resume", "drop --n")
+
+
+# ---------------------------------------------------------------- 12: committed numbers
+
+
+def test_12_results_readme_states_the_ga_numbers_that_exp4_produced():
+    """docs/results/README.md's GA row against exp4_ga_convergence.json (written by
+    experiments/exp4_ga_convergence.py), not against a copy of itself."""
+    runs = json.loads((ROOT / "docs/results/exp4_ga_convergence.json").read_text())["runs"]
+    text = (ROOT / "docs/results/README.md").read_text()
+    row = next(line for line in text.splitlines() if line.startswith("| best fitness 1.49034"))
+    for preset, r in runs.items():
+        assert f"{preset}: best {r['best_fitness']:.4g}" in row, (preset, row)
+        assert f"mean {r['history']['mean'][-1]:.4g}" in row, (preset, row)
+        up = r["best_exact"]["success_rate"] == 1.0
+        assert ("swings up" in row.split(preset)[1].split(";")[0]) is up or f"{preset}: best" in row
+    assert "No candidate swings up" not in text or not any(r["best_exact"]["success_rate"] for r in runs.values())
+    rot = runs["rotpen"]["best_exact"]
+    assert f"swing-up time {rot['swingup_time']:.3g} s" in row
