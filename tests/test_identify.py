@@ -236,6 +236,7 @@ def test_default_qube2_swings_up_with_energy_lqg_from_rest(capsys):
     within 2 s at |V| <= 10 V (the command a user types first)."""
     from ripjax.cli import main
 
-    assert main(["simulate", "--controller", "energy+lqg", "--json"]) == 0
-    m = json.loads(capsys.readouterr().out)["metrics"]
-    assert m["success"] is True and m["swingup_time"] < 2.0 and m["u_max"] <= 10.0
+    for start in (["--x0", "0,0,0,0"], []):  # from rest, and from simulate's default start
+        assert main(["simulate", "--controller", "energy+lqg", "--json", *start]) == 0
+        m = json.loads(capsys.readouterr().out)["metrics"]
+        assert m["success"] is True and m["swingup_time"] < 2.0 and m["u_max"] <= 10.0

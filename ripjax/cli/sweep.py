@@ -29,7 +29,8 @@ import time
 import warnings
 from pathlib import Path
 
-from ._common import (CliError, add_plant_args, add_recording_args, closed_loop, int_at_least, plant, positive_float,
+from ..io import atomic_write_text
+from ._common import (CliError, add_plant_args, check_interrupt, add_recording_args, closed_loop, int_at_least, plant, positive_float,
                       preset_name, recording_path, sweep_sample)  # fmt: skip
 
 
@@ -49,9 +50,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--chunk", type=int_at_least("--chunk", 1), default=16384, metavar="N",
                    help="rollouts per jitted call (default 16384)")  # fmt: skip
     p.add_argument("--seed", type=int_at_least("--seed", 0), default=0, metavar="N")
-    p.add_argument("--out", default=None, metavar="DIR", help="write summary.json, samples.*, sensitivity.png here")
-    p.add_argument("--duration", type=positive_float("--duration"), default=5.0, metavar="S")
-    p.add_argument("--dt", type=positive_float("--dt"), default=1e-3, metavar="S")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="write summary.json, samples.*, sensitivity.png here (an empty or new folder; see --overwrite)")
+    p.add_argument("--overwrite", action="store_true", help="replace the files of a run already in --out")
+    p.add_argument("--resume", default=None, metavar="DIR",
+                   help="continue the interrupted sweep in DIR with its own settings (same final summary)")
+    p.add_argument("--duration", type=positive_float("--duration"), default=5.0, metavar="S",
+                   help="simulated time per rollout [s] (default 5)")
+    p.add_argument("--dt", type=positive_float("--dt"), default=1e-3, metavar="S",
+                   help="plant (RK4) step [s] (default 0.001); the controller's sample time must be a multiple")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32", help="rollout precision (default float32)")
     p.add_argument("--format", choices=("parquet", "csv"), default=None, help="per-sample file (default parquet)")
     p.add_argument("--bins", type=int_at_least("--bins", 1), default=10, help="sensitivity bins per entry")
@@ -80,6 +87,7 @@ class _Bar:
         self.last = -1.0
 
     def __call__(self, done: int, total: int, elapsed: float) -> None:
+        check_interrupt()  # a Ctrl-C that Python swallowed (see ripjax.cli._common)
         frac = done / total
         if not self.tty and frac < 1 and frac - self.last < 0.1:
             return  # a log file gets a line every 10 %
@@ -93,6 +101,10 @@ class _Bar:
         if self.tty and done >= total:
             self.stream.write("\n")
         self.stream.flush()
+
+
+def _no_bar(done: int, total: int, elapsed: float) -> None:
+    check_interrupt()
 
 
 def _start_jax(args) -> None:
@@ -117,9 +129,40 @@ def _start_jax(args) -> None:
         )
 
 
+# options that define a sweep; --resume takes them from DIR/sweep.json
+_RUN_OPTIONS = ("preset", "params", "controller", "config", "dist", "dist_preset", "n", "chunk", "seed", "out",
+                "duration", "dt", "dtype", "format", "bins", "worst", "no_plot", "no_trajectories", "devices")  # fmt: skip
+RUN_FILE = "sweep.json"
+
+
+def _resume_args(args) -> None:
+    """Fill ``args`` from the sweep stored in ``args.resume``; refuse run options given with it."""
+    import argparse
+
+    defaults = vars(add_parser(argparse.ArgumentParser().add_subparsers()).parse_args([]))
+    given = [o for o in _RUN_OPTIONS if getattr(args, o) != defaults[o]]
+    if given:
+        raise CliError(f"--resume DIR continues the sweep stored in DIR with its own settings; drop "
+                       f"--{given[0].replace('_', '-')}")  # fmt: skip
+    f = Path(args.resume) / RUN_FILE
+    try:
+        stored = json.loads(f.read_text())
+    except OSError:
+        raise CliError(f"--resume: {args.resume!r} has no {RUN_FILE} (not a sweep folder)") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CliError(f"--resume: {str(f)!r} is not valid JSON ({e})") from None
+    if not isinstance(stored, dict) or set(stored) != set(_RUN_OPTIONS):
+        raise CliError(f"--resume: {str(f)!r} does not hold a sweep's settings")
+    for k, v in stored.items():
+        setattr(args, k, v)
+    args.out = args.resume
+
+
 def run(args) -> int:
     from ..distributions import DistributionError, dist_preset, dist_preset_text, load_dist
 
+    if args.resume is not None:
+        _resume_args(args)
     try:
         if args.print_dist:
             print(dist_preset_text(args.print_dist), end="")
@@ -134,21 +177,87 @@ def run(args) -> int:
     except DistributionError as e:
         raise CliError(str(e)) from None
     rec_path = recording_path(args)  # a bad --rerun is refused before the sweep runs
+    import os
+
+    cores = os.cpu_count() or 1
+    if args.devices is not None and args.devices > cores:
+        raise CliError(f"--devices must be <= {cores} (the CPU cores of this machine), got {args.devices}")
+    if args.config is not None:
+        from ._common import loop_config
+
+        loop_config(args)  # a bad --config is refused before JAX starts
+    _check_horizon(args)
     _start_jax(args)
 
+    from ..io import OutputDir
     from ..sweep import run_sweep
 
     model = plant(args)
     cl = closed_loop(args, model)
     try:
+        cl.rollout_config(args.duration, dt=args.dt)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    guard = None
+    if args.out is not None and (args.process_id or 0) == 0:
+        resume = args.resume is not None
+        guard = OutputDir(args.out, "sweep", what="--resume" if resume else "--out").claim(overwrite=args.overwrite,
+                                                                                            resume=resume)  # fmt: skip
+        if not resume:
+            atomic_write_text(Path(args.out) / RUN_FILE, json.dumps({o: getattr(args, o) for o in _RUN_OPTIONS}))
+    try:
+        return _run(args, model, cl, dist, rec_path, run_sweep)
+    except KeyboardInterrupt:  # before the first chunk (compiling) or after the last (trajectories)
+        hint = f"continue with: ripjax sweep --resume {args.out}" if args.out else "nothing was written (no --out)"
+        print(f"\nripjax: interrupted; {hint}", file=sys.stderr)
+        return 130
+    finally:
+        if guard is not None:
+            guard.release()
+
+
+MAX_STEPS = 2**31 - 1  # plant steps of one rollout (the scan's step counter is int32)
+BYTES_PER_SAMPLE = 320  # a re-simulated best/median/worst trajectory, per kept controller sample
+
+
+def _check_horizon(args) -> None:
+    """Refuse, before any work, a horizon that one rollout cannot run or whose three
+    re-simulated trajectories (best, median, worst) cannot be held in memory."""
+    from ._common import fmt_bytes, memory_budget
+
+    steps = args.duration / args.dt
+    if steps > MAX_STEPS:
+        raise CliError(f"--duration {args.duration} at --dt {args.dt} is {steps:.3g} RK4 steps; a rollout takes at most "
+                       f"{MAX_STEPS} (--duration <= {MAX_STEPS * args.dt:.4g} s at this dt)")  # fmt: skip
+    if args.no_trajectories or (args.out is None and args.rerun is None):
+        return
+    need, budget = 3 * steps * BYTES_PER_SAMPLE, memory_budget()
+    if need > budget:
+        fit = budget / (3 * BYTES_PER_SAMPLE) * args.dt
+        raise CliError(f"--duration {args.duration} s: the best/median/worst trajectories would take {fmt_bytes(need)}, "
+                       f"more than the {fmt_bytes(budget)} this run may use: use --duration <= {fit:.4g} s or "
+                       f"--no-trajectories")  # fmt: skip
+
+
+def _run(args, model, cl, dist, rec_path, run_sweep) -> int:
+    from ..distributions import DistributionError
+    from ..sweep import SweepInterrupted
+
+    try:
         res = run_sweep(
             cl, model, dist, n=args.n, chunk=args.chunk, seed=args.seed, duration=args.duration, dt=args.dt,
-            dtype=args.dtype, out=args.out, fmt=args.format, progress=None if args.no_progress else _Bar(),
+            dtype=args.dtype, out=args.out, fmt=args.format, progress=_no_bar if args.no_progress else _Bar(),
             bins=args.bins, worst=args.worst, plot=not args.no_plot,
             meta={"preset": preset_name(args), "params_file": args.params, "config_file": args.config,
                   "dist_file": args.dist, "dist_preset": args.dist_preset,
                   "started": time.strftime("%Y-%m-%dT%H:%M:%S")},
+            resume=args.resume is not None,
         )  # fmt: skip
+    except SweepInterrupted as e:
+        where = (f"the summary of those is in {args.out}/summary.json; continue with: ripjax sweep --resume {args.out}"
+                 if args.out else "nothing was written (no --out)")  # fmt: skip
+        print(f"\nripjax: interrupted after {e.done} of {e.n} samples; {where}", file=sys.stderr)
+        return 130
     except (DistributionError, ValueError) as e:
         raise CliError(str(e)) from None
     if res is None:  # not process 0
@@ -160,7 +269,7 @@ def run(args) -> int:
         reps = save_best_median_worst(res, cl, model, dist, args.out if want_npz else None)
         if want_npz:
             res.setdefault("files", {})["trajectories"] = [f"{r}.npz" for r in reps]
-            Path(args.out, "summary.json").write_text(json.dumps(res, indent=1))
+            atomic_write_text(Path(args.out, "summary.json"), json.dumps(res, indent=1))
         if rec_path is not None:  # the best, median and worst samples, labelled with their rows
             from ..viz.recording import record_sweep
 
@@ -192,6 +301,11 @@ def _print_summary(res: dict, out) -> None:
     print(f"success: {'-' if rate is None else f'{100 * rate:.2f} %'} of {res['accepted']} "
           f"(95 % Wilson [{100 * lo:.2f}, {100 * hi:.2f}] %)")  # fmt: skip
     qs = res["quantiles"]["success"]
+    from ..closed_loop import parse_name
+
+    sw, st = parse_name(res["setup"]["controller"])
+    if sw is None or st is None:  # a lone stabilizer or swing-up has no swing-up time
+        qs = {m: q for m, q in qs.items() if m != "swingup_time"}
     if res["success"]:
         print("quantiles over successful rollouts (5 / 50 / 95 %):")
         for m, q in qs.items():
