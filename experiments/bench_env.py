@@ -237,7 +237,7 @@ def gym_single_rate(preset, T):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a smoke run with few steps (seconds)")
-    ap.add_argument("--preset", default="qube2")
+    ap.add_argument("--preset", default="qube2-courseware")  # the NumPy loop has no dry friction or delay
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "results")
     a = ap.parse_args(argv)
     p = ripjax.preset(a.preset)

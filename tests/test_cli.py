@@ -44,7 +44,7 @@ def test_simulate_writes_npz_and_json(capsys, tmp_path):
     out_file = tmp_path / "run.npz"
     rc, out, _ = _run(
         capsys, "simulate", "--controller", "open-loop", "--input", "step:1@0.5", "--x0", "0,0,0.2733,0",
-        "--duration", "2", "--out", str(out_file), "--json",
+        "--duration", "2", "--out", str(out_file), "--json", "--preset", "qube2-courseware",
     )  # fmt: skip
     assert rc == 0
     summary = json.loads(out)

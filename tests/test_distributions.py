@@ -28,7 +28,7 @@ from ripjax.params import FIELDS, ParamsError, params_to_dict, validate_params
 
 def draw(spec_dict, n=4000, base=None, seed=0):
     """``n`` samples of a spec (dict form), as {name: array}, plus the resolved spec."""
-    base = base or ripjax.preset("qube2")
+    base = base or ripjax.preset("qube2-courseware")
     rs = parse_dist(spec_dict).resolve(base)
     root = jax.random.key(seed)
 
@@ -171,7 +171,7 @@ def test_an_entry_keeps_its_draws_when_others_are_added():
 
 
 def test_derived_geometry_keeps_the_shape_of_each_link():
-    q = ripjax.preset("qube2")
+    q = ripjax.preset("qube2-courseware")
     v, rs = draw({"plant": {"l_p": {"dist": "uniform", "low": 0.1, "high": 0.2},
                             "m_p": {"dist": "uniform", "low": 0.01, "high": 0.05},
                             "m_a": {"dist": "uniform", "low": 0.05, "high": 0.2}}}, n=256)  # fmt: skip

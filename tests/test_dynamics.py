@@ -52,7 +52,7 @@ def _lagrange_accelerations(p, x, tau, tau_p):
 
 
 def test_accelerations_match_an_independent_3d_lagrangian(any_preset, rng):
-    p = any_preset
+    p = any_preset._replace(c_a=0.0, c_p=0.0)  # dry friction: test_energy_balance_with_coulomb_...
     x = jnp.asarray(rng.uniform([-3, -20, -7, -30], [3, 20, 7, 30], size=(50, 4)))
     tau, tau_p = jnp.asarray(rng.normal(0, 0.1, 50)), jnp.asarray(rng.normal(0, 0.01, 50))
     ref = np.asarray(jax.jit(jax.vmap(lambda *a: _lagrange_accelerations(p, *a)))(x, tau, tau_p))
@@ -176,8 +176,7 @@ def test_coulomb_friction_decays_the_swing_linearly(qube2):
 def test_zero_rig_effects_are_the_ideal_model(any_preset, rng):
     """With the new fields at their defaults the vector field equals the one computed with
     the Coulomb and offset terms removed by hand (the ideal model of the derivation)."""
-    p = any_preset
-    assert (p.c_a, p.c_p, p.V_off, p.delay) == (0.0, 0.0, 0.0, 0.0)
+    p = any_preset._replace(c_a=0.0, c_p=0.0, V_off=0.0, delay=0.0)
     x = rng.uniform([-3, -20, -7, -30], [3, 20, 7, 30], size=(100, 4))
     v = rng.uniform(-15, 15, size=100)
     ideal = deriv_numpy(p._replace(omega_c=1.0), x, v)  # c = 0: omega_c must not matter

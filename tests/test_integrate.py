@@ -1,4 +1,5 @@
 """RK4 against conservation laws, its convergence order, and an independent solver."""
+import pytest
 
 import jax.numpy as jnp
 import numpy as np
@@ -56,10 +57,14 @@ def test_energy_error_falls_at_least_at_fourth_order(conservative):
     assert 3.8 < slope < 5.3, (slope, errs)
 
 
-def test_rollout_agrees_with_solve_ivp_under_voltage(any_preset):
+@pytest.mark.parametrize("name", ["qube2-courseware", "rotpen", "thesis"])
+def test_rollout_agrees_with_solve_ivp_under_voltage(name):
     """Full model (friction, back-EMF, saturated constant voltage) vs SciPy DOP853.
     At dt = 0.25 ms the RK4 truncation error is ~1e-9 on qube2 (7.7e-7 at 1 ms)."""
-    p = any_preset
+    # The identified qube2 is left out: its 20x less damped pendulum tumbles chaotically under
+    # the saturated voltage and amplifies the same step error past 1e-8 within a second (the
+    # integrator's order is checked in test_state_error_falls_at_fourth_order).
+    p = ripjax.preset(name)
     ctrl, gains = ripjax.parse_input_spec("const:12", 3.0)  # 12 V > V_max: saturates at 10 V
     cfg = ripjax.RolloutConfig(duration=3.0, dt=2.5e-4, save_every=200)
     x0 = [0.1, 0.0, np.pi - 0.3, 0.0]

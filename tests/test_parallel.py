@@ -39,7 +39,7 @@ def _assert_same(a, b, rtol=1e-12):
 
 def _cases():
     """(args, kwargs) of rollout_batch calls covering every kind of batched argument."""
-    p = ripjax.preset("qube2")
+    p = ripjax.preset("qube2-courseware")
     cfg = ripjax.RolloutConfig(duration=0.2)
     out = []
     # x0 batched, odd sizes (padding), float64 and float32

@@ -54,7 +54,7 @@ def test_1_closed_loop_toml_holds_the_tuned_gains_and_replays_the_fitness(tuned,
         table, key = name.split(".")
         assert cfg[table][key] == value  # not the thesis's 100 / 2.5 / 0.2 / 0.05
     assert cfg["run"] == {"controller": "pd+lqr", "x0": [0.0, 0.0, 0.05, 0.0], "duration": 0.5, "dt": 1e-3,
-                          "preset": "rotpen"}  # fmt: skip
+                          "preset": "qube2"}  # fmt: skip  (tune's default plant)
     rc, text, err = _run(capsys, "simulate", "--config", out / "closed_loop.toml", "--json")
     assert rc == 0, err
     sim = json.loads(text)

@@ -305,8 +305,9 @@ def tune(
         if "fingerprint" not in data or str(data["fingerprint"]) != fp:
             raise TuneError(f"resume: the checkpoint in {str(out_dir)!r} was made with other settings "
                             "(problem, method, GA/gradient settings, seed or chunk differ)")  # fmt: skip
-        need = (("population", "fitness", "key_data", "generation", "hist_best", "hist_mean", "hist_best_z")
-                if method == "ga" else ("w", "step", "best_z", "best_fitness", "hist_best", "hist_steps"))
+        need = {"ga": ("population", "fitness", "key_data", "generation", "hist_best", "hist_mean", "hist_best_z"),
+                "cmaes": ("key_data", "generation", "best_z", "best_fitness"),
+                "grad": ("w", "step", "best_z", "best_fitness", "hist_best", "hist_steps")}[method]
         need += ("rollouts", "compute_s", "compile_s", "computed")
         missing = [k for k in need if k not in data]
         if missing:
