@@ -211,17 +211,23 @@ def _static(space: FitSpace) -> tuple:
     return (space.fields, space.scale, space.unit)
 
 
+def quadratic_states(y: np.ndarray, ts: float, *, at_end: bool = False) -> np.ndarray:
+    """States ``(S, 4)`` from a least-squares quadratic through each window of angles
+    ``y`` (S, W, 2): value and slope at the window's first sample (or its last, ``at_end``:
+    a causal estimate). Quantized differences are too coarse for velocities."""
+    w = y.shape[1]
+    k = np.arange(w, dtype=np.float64) - (w - 1 if at_end else 0)
+    vand = np.stack([np.ones_like(k), k, k * k], axis=1)
+    coef = np.linalg.lstsq(vand, y.transpose(1, 0, 2).reshape(w, -1), rcond=None)[0].reshape(3, -1, 2)
+    x = np.empty((y.shape[0], 4))
+    x[:, 0], x[:, 2] = coef[0, :, 0], coef[0, :, 1]
+    x[:, 1], x[:, 3] = coef[1, :, 0] / ts, coef[1, :, 1] / ts
+    return x
+
+
 def initial_states(seg: Segments, ts: float, n_fit: int = 8) -> np.ndarray:
-    """First guesses of each segment's initial state: measured angles, velocities from a
-    quadratic fitted to the first ``n_fit`` samples (quantized differences are too coarse)."""
-    k = np.arange(min(n_fit, seg.y.shape[1]))
-    vand = np.stack([np.ones_like(k), k, k * k], axis=1).astype(np.float64)
-    coef = np.linalg.lstsq(vand, seg.y[:, : k.size, :].transpose(1, 0, 2).reshape(k.size, -1), rcond=None)[0]
-    coef = coef.reshape(3, seg.n, 2)
-    x0 = np.empty((seg.n, 4))
-    x0[:, 0], x0[:, 2] = coef[0, :, 0], coef[0, :, 1]
-    x0[:, 1], x0[:, 3] = coef[1, :, 0] / ts, coef[1, :, 1] / ts
-    return x0
+    """First guesses of each segment's initial state from its first ``n_fit`` samples."""
+    return quadratic_states(seg.y[:, : min(n_fit, seg.y.shape[1])], ts)
 
 
 def _huber_np(r, c):

@@ -44,6 +44,8 @@ class PDGains(NamedTuple):
     exo: Any  # (N, 3): target_theta, target_alpha [rad, log coordinates], feed-forward [V]
     k0: Any  # log sample index of t = 0 of the rollout
     ts: Any  # log sample time [s]
+    e0: Any = (0.0, 0.0)  # filter state at t = 0: the last errors ...
+    d0: Any = (0.0, 0.0)  # ... and filtered differences (zero at the log's start)
 
 
 class PDState(NamedTuple):
@@ -67,8 +69,8 @@ def logged_pd_controller() -> Controller:
 
     def init(g: PDGains, x0):
         del x0
-        z = jnp.zeros(2, jnp.asarray(g.a).dtype)
-        return PDState(e_prev=z, d=z)
+        dt = jnp.asarray(g.a).dtype
+        return PDState(e_prev=jnp.asarray(g.e0, dt), d=jnp.asarray(g.d0, dt))
 
     def step(g: PDGains, s: PDState, obs, t):
         k = jnp.clip(jnp.round(t / g.ts).astype(jnp.int32) + g.k0, 0, g.exo.shape[0] - 1)
@@ -80,7 +82,7 @@ def logged_pd_controller() -> Controller:
     return Controller(init=init, step=step, name="logged-pd")
 
 
-def pd_gains_from_log(log, *, k0: int = 0, settings: dict | None = None) -> PDGains:
+def pd_gains_from_log(log, *, k0: int = 0, settings: dict | None = None, state: PDState | None = None) -> PDGains:
     s = {**DECAR, **(settings or {})}
     ts = float(np.median(np.diff(log.t)))
     a = s["tau"] / (1.0 + s["tau"] / s["rate"])
@@ -89,6 +91,8 @@ def pd_gains_from_log(log, *, k0: int = 0, settings: dict | None = None) -> PDGa
     return PDGains(
         kp=np.array([s["kp_theta"], s["kp_alpha"]]), kd=np.array([s["kd_theta"], s["kd_alpha"]]),
         a=a, b=b, v_max=s["v_max"], exo=exo, k0=k0, ts=ts,
+        e0=(0.0, 0.0) if state is None else tuple(np.asarray(state.e_prev, float)),
+        d0=(0.0, 0.0) if state is None else tuple(np.asarray(state.d, float)),
     )  # fmt: skip
 
 
@@ -132,16 +136,14 @@ def closed_loop_replay(params: PlantParams, log, *, start: float = 4.0, fall: fl
     seg = make_segments([log], 25, first=k0)
     seg = seg.take(np.array([0]))
     x0 = fit_states(params, seg, ts)[0]
-    g = pd_gains_from_log(log, k0=k0, settings=settings)
-    ctrl = logged_pd_controller()
+    g = pd_gains_from_log(log, k0=k0, settings=settings, state=st)
+    ctrl = logged_pd_controller()  # cached: every replay shares one compilation
     n = log.t.size - k0
     duration = (n - 1) * ts
     n_sub = max(1, int(np.ceil(ts / 1e-3 - 1e-9)))
     cfg = ripjax.RolloutConfig(duration=round(duration / ts) * ts, dt=ts / n_sub, ctrl_every=n_sub, save_every=1,
                                theta_dot_max=1e4, alpha_dot_max=1e4)
-    init_state = PDState(e_prev=jnp.asarray(st.e_prev), d=jnp.asarray(st.d))
-    ctrl_start = Controller(init=lambda gg, x: init_state, step=ctrl.step, name="logged-pd-from-state")
-    res = ripjax.rollout(params, ctrl_start, g, jnp.asarray(x0), cfg,
+    res = ripjax.rollout(params, ctrl, g, jnp.asarray(x0), cfg,
                          sensor=Sensor(noise_std=jnp.zeros(2), counts_per_rev=jnp.asarray(float(counts_per_rev))))
     tr = res.trajectory
     t = np.asarray(tr.t)

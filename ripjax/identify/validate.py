@@ -18,7 +18,7 @@ from typing import Sequence
 import numpy as np
 
 from ..params import PlantParams
-from .lm import default_n_sub, predict_segments
+from .lm import default_n_sub, predict_segments, quadratic_states
 from .segments import Segments, make_segments
 
 __all__ = ["HORIZONS", "causal_states", "prediction_errors", "summarize_errors"]
@@ -27,16 +27,8 @@ HORIZONS = (0.01, 0.05, 0.1)
 
 
 def causal_states(y_hist: np.ndarray, ts: float) -> np.ndarray:
-    """States at the last sample of each history ``y_hist`` (S, W + 1, 2) from a quadratic
-    least-squares fit of each angle (value and slope at the end)."""
-    w = y_hist.shape[1]
-    k = np.arange(w, dtype=np.float64) - (w - 1)  # 0 at the end
-    vand = np.stack([np.ones_like(k), k, k * k], axis=1)
-    coef = np.linalg.lstsq(vand, y_hist.transpose(1, 0, 2).reshape(w, -1), rcond=None)[0].reshape(3, -1, 2)
-    x = np.empty((y_hist.shape[0], 4))
-    x[:, 0], x[:, 2] = coef[0, :, 0], coef[0, :, 1]
-    x[:, 1], x[:, 3] = coef[1, :, 0] / ts, coef[1, :, 1] / ts
-    return x
+    """States at the last sample of each history ``y_hist`` (S, W + 1, 2)."""
+    return quadratic_states(y_hist, ts, at_end=True)
 
 
 def prediction_errors(params: PlantParams, logs: Sequence, ts: float, *, horizons: Sequence[float] = HORIZONS,
