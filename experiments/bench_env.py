@@ -19,6 +19,10 @@ Engines:
   ``math`` (the gym-brt / quanser_robots style), and the same code vectorized with NumPy
   arrays for 64 and 4096 envs.
 
+``--baseline REV`` adds ``jax-env@REV``: the same program on the env of git revision
+``REV`` (its ``ripjax/env/core.py``, loaded beside the current one), timed in the same
+run, so that a change to the env is measured before/after under the same load.
+
 A consistency check steps ``numpy-loop`` and ``jax-env`` (float64) side by side for 500
 steps under the same actions: states agree to round-off (printed, and asserted < 1e-8).
 
@@ -28,6 +32,7 @@ gives; the load average is recorded). Usage::
 
     python experiments/bench_env.py            # full run (~1 minute)
     python experiments/bench_env.py --quick    # smoke run (seconds)
+    python experiments/bench_env.py --baseline 030833d   # and the env of that revision
 
 Writes ``<out>/bench_env.json`` and ``bench_env.md`` (default ``docs/results``).
 """
@@ -35,7 +40,10 @@ Writes ``<out>/bench_env.json`` and ``bench_env.md`` (default ``docs/results``).
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import math
+import subprocess
+import tempfile
 import os
 import platform
 import sys
@@ -158,6 +166,24 @@ def consistency(p, c, n=500):
 # ----------------------------------------------------------------------------- JAX
 
 
+def baseline_env_class(rev: str):
+    """``FurutaEnv`` and ``EnvConfig`` of ``ripjax/env/core.py`` at git revision ``rev``."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        src = subprocess.run(["git", "show", f"{rev}:ripjax/env/core.py"], cwd=root, check=True, capture_output=True,
+                             text=True).stdout  # fmt: skip
+    except subprocess.CalledProcessError as e:
+        raise SystemExit(f"--baseline {rev}: no ripjax/env/core.py at that revision ({e.stderr.strip()})") from None
+    path = Path(tempfile.mkdtemp()) / "core_baseline.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location("ripjax.env._core_baseline", path)
+    mod = importlib.util.module_from_spec(spec)
+    mod.__package__ = "ripjax.env"  # its relative imports resolve to the current ripjax
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod.FurutaEnv, mod.EnvConfig
+
+
 def jax_program(env: FurutaEnv, T: int):
     def run(keys, state, params):
         def body(carry, i):
@@ -237,6 +263,7 @@ def gym_single_rate(preset, T):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a smoke run with few steps (seconds)")
+    ap.add_argument("--baseline", metavar="REV", help="also time the env of this git revision (before/after)")
     ap.add_argument("--preset", default="qube2-courseware")  # the NumPy loop has no dry friction or delay
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "results")
     a = ap.parse_args(argv)
@@ -261,10 +288,17 @@ def main(argv=None) -> int:
                      "steps_per_s": steps / wall, "steps_per_s_cpu": steps / (cpu / threads) if cpu > 0 else None})  # fmt: skip
         print(f"{engine:11s} {n:5d} envs  {steps / wall:14,.0f} env-steps/s", flush=True)
 
+    base_env = None
+    if a.baseline:
+        Env0, Cfg0 = baseline_env_class(a.baseline)
+        base_env = Env0(Cfg0())
     for n in sizes:
         T = max(10, int(T_jax[n] * scale))
         w, cp, nd = jax_rate(env, params, n, T)
         row("jax-env", n, n * T, w, cp, nd)
+        if base_env is not None:  # the same program on the baseline's env, right after
+            w, cp, nd = jax_rate(base_env, params, n, T)
+            row(f"jax-env@{a.baseline}", n, n * T, w, cp, nd)
     for n in sizes:
         T = max(5, int(T_gym[n] * scale))
         w, cp = gym_vector_rate(a.preset, n, T)
@@ -278,7 +312,7 @@ def main(argv=None) -> int:
         row("numpy-loop", n, n * T, w, cp, 1)
     la1 = os.getloadavg()
     res = {"description": "env-steps per second (one step = one 2 ms controller sample: 2 RK4 steps at 1 ms); "
-                          "see experiments/bench_env.py", "preset": a.preset, "quick": a.quick,
+                          "see experiments/bench_env.py", "preset": a.preset, "quick": a.quick, "baseline": a.baseline,
            "consistency_max_abs_state_diff": err,
            "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(), "devices": N_DEV,
                        "jax": jax.__version__, "numpy": np.__version__, "load_avg_before": la0, "load_avg_after": la1},
@@ -300,6 +334,12 @@ def main(argv=None) -> int:
               f"Target: >= 20 M env-steps/s for the JAX env at 4096 envs: "
               f"{jx[sizes[-1]]['steps_per_s'] / 1e6:.1f} M (wall), "
               f"{(jx[sizes[-1]]['steps_per_s_cpu'] or 0) / 1e6:.1f} M (cpu) at {sizes[-1]} envs."]  # fmt: skip
+    if a.baseline:
+        b0 = {r["envs"]: r for r in rows if r["engine"] == f"jax-env@{a.baseline}"}
+        lines.append(f"Before/after in this run (`--baseline {a.baseline}`): " + "; ".join(
+            f"{n} envs {b0[n]['steps_per_s'] / 1e6:.2f} -> {jx[n]['steps_per_s'] / 1e6:.2f} M/s wall, "
+            f"{(b0[n]['steps_per_s_cpu'] or 0) / 1e6:.2f} -> {(jx[n]['steps_per_s_cpu'] or 0) / 1e6:.2f} M/s cpu"
+            for n in sizes) + ".")  # fmt: skip
     text = "\n".join(lines) + "\n"
     a.out.mkdir(parents=True, exist_ok=True)
     import json

@@ -41,13 +41,16 @@ def _env_run(env, params, x0, actions, key):
     return (jnp.concatenate([st.x[None], xs]), jnp.concatenate([st.y[None], ys]), r, te, succ)
 
 
-@pytest.mark.parametrize("noise", [False, True])
-def test_env_agrees_with_rollout_step_for_step(rotpen, noise):
-    """Same actions, same keys: the env's states and encoder readings are the rollout's."""
+@pytest.mark.parametrize("preset,noise", [("rotpen", False), ("qube2", True)])
+def test_env_agrees_with_rollout_step_for_step(preset, noise):
+    """Same actions, same keys: the env's states and encoder readings are the rollout's
+    (the identified qube2: with its 2 ms input delay and the shaft's dry friction)."""
+    plant = ripjax.preset(preset)
+    assert (float(plant.delay) > 0) == (preset == "qube2")
     cfg = EnvConfig(task="swingup", ctrl_every=2, max_steps=400, sensor_noise=noise, theta_limit=100.0)
     env = FurutaEnv(cfg)
     ns = (2e-3, 1e-3) if noise else (0.0, 0.0)
-    params = env.default_params(plant=rotpen, noise_std=ns, dtype=jnp.float64)
+    params = env.default_params(plant=plant, noise_std=ns, dtype=jnp.float64)
     n = cfg.max_steps
     t = np.arange(n) * cfg.ctrl_dt  # a pump near the pendulum's frequency, beyond V_max (clipping too)
     actions = jnp.asarray(12.0 * np.sign(np.sin(2 * np.pi * 1.3 * t)) + np.random.default_rng(0).uniform(-2, 2, n))
@@ -56,7 +59,7 @@ def test_env_agrees_with_rollout_step_for_step(rotpen, noise):
     xs, ys, _, te, succ = jax.jit(_env_run, static_argnums=0)(env, params, x0, actions, key)
     rc = ripjax.RolloutConfig(duration=n * cfg.ctrl_dt, dt=cfg.dt, ctrl_every=cfg.ctrl_every, save_every=1)
     sensor = Sensor(noise_std=jnp.asarray(ns), counts_per_rev=jnp.asarray(2048.0))
-    res = ripjax.rollout(rotpen, _replay(), {"u": actions}, x0, rc, key=key, sensor=sensor)
+    res = ripjax.rollout(plant, _replay(), {"u": actions}, x0, rc, key=key, sensor=sensor)
     tr = res.trajectory
     np.testing.assert_allclose(xs[:-1], tr.x, rtol=0, atol=1e-12)
     np.testing.assert_allclose(xs[-1], res.x_final, rtol=0, atol=1e-12)
@@ -175,6 +178,8 @@ def test_config_and_params_errors():
         FurutaEnv().default_params(noise_std=(1e-3, 1e-3))
     with pytest.raises(ValueError, match="noise_std"):
         FurutaEnv(EnvConfig(sensor_noise=True)).default_params(noise_std=(-1.0, 0.0))
+    with pytest.raises(ValueError, match="'delay' must be in"):
+        FurutaEnv(EnvConfig(ctrl_every=1)).default_params("qube2")  # 2 ms delay > 1 ms sample
 
 
 def test_policy_controller_sees_what_the_env_shows(rotpen):

@@ -15,7 +15,10 @@ sensor and the voltage limit live in :class:`EnvParams`, a pytree.
 **Timing.** One env step is one controller sample, ``ctrl_dt = ctrl_every * dt``: the
 action is clipped to ``+-V_max`` (the plant's amplifier limit, per plant) and held over
 ``ctrl_every`` RK4 steps of the plant at ``dt`` (:func:`ripjax.integrate.rk4_step`, the
-rollout's integrator). The encoders are read at every sample with
+rollout's integrator); a plant with an input delay (``PlantParams.delay``, e.g. the
+identified ``qube2``'s 2 ms, at most one sample) gets each new voltage ``delay`` seconds
+late, the previous one acting until then (:func:`ripjax.integrate.delayed_input`, as in
+the rollout). The encoders are read at every sample with
 :func:`ripjax.sensors.measure`, the rollout's sensor model, with the step's ``key``
 (noise only with ``EnvConfig.sensor_noise``).
 Given the same actions and keys the env's states are those of :func:`ripjax.rollout`
@@ -74,7 +77,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..fastmath import sincos
-from ..integrate import rk4_step
+from ..integrate import delayed_input, rk4_step
 from ..params import PlantParams, preset
 from ..engine import RolloutConfig
 from ..sensors import QUBE2_COUNTS, Sensor, measure
@@ -209,6 +212,15 @@ class EnvState(NamedTuple):
         return jnp.stack([self.w_theta, self.w_alpha], axis=-1)
 
 
+def _shared(flag, dtype):
+    """``flag``, computed once for all its users: ``ripjax.engine._shared_flag``'s trick (XLA
+    on CPU copies cheap producers into every consumer kernel, but not a ``sqrt``). The
+    divergence flag feeds the four state selects and the band test of every plant step,
+    the end-of-episode flag the ~13 selects of the auto-reset: without it each select
+    recomputes the whole test (24 % of a 4096-env step, ``experiments/bench_env.py``)."""
+    return jnp.sqrt(jnp.where(flag, jnp.ones((), dtype), jnp.zeros((), dtype))) > 0.5
+
+
 def _e_alpha(alpha):
     """``wrap(alpha - pi)`` as the rollout forms it (zero upright)."""
     two_pi = 2.0 * np.pi
@@ -232,6 +244,9 @@ class FurutaEnv:
             raise ValueError(f"noise_std must be two finite numbers >= 0 [rad], got {noise_std!r}")
         if np.any(ns > 0) and not self.config.sensor_noise:
             raise ValueError("noise_std > 0 needs EnvConfig(sensor_noise=True) (the env would ignore it)")
+        d = float(np.max(np.asarray(p.delay)))
+        if not (np.isfinite(d) and 0 <= d <= self.config.ctrl_dt * (1 + 1e-9)):
+            raise ValueError(f"plant field 'delay' must be in [0, ctrl_dt = {self.config.ctrl_dt:g}] s for the env, got {d:g} s")
         if not (np.isfinite(counts_per_rev) and counts_per_rev >= 0):
             raise ValueError(f"counts_per_rev must be a finite number >= 0 (0: no quantization), got {counts_per_rev!r}")
         cast = lambda v: jnp.asarray(v, dtype)  # noqa: E731
@@ -320,11 +335,12 @@ class FurutaEnv:
         tlo = state.t_last_out
         div = state.done
         num_bad = jnp.zeros((), bool)
-        for j in range(c.ctrl_every):  # the rollout's plant_step: RK4, divergence, band
-            xn = rk4_step(p, xs, u, zero, c.dt, "voltage")
+        u_old = state.u_prev
+        for j in range(c.ctrl_every):  # the rollout's tick: input delay, RK4, divergence, band
+            xn = rk4_step(p, xs, delayed_input(u_old, u, j, c.dt, p.delay), zero, c.dt, "voltage")
             bad = ~jnp.isfinite(xn[0] + xn[1] + xn[2] + xn[3])
             bad = bad | (jnp.abs(xn[1]) > _ROLLOUT.theta_dot_max) | (jnp.abs(xn[3]) > _ROLLOUT.alpha_dot_max)
-            div_n = div | bad
+            div_n = _shared(div | bad, dtype)
             xs = tuple(jnp.where(div_n, xo, xi) for xo, xi in zip(xs, xn))
             t1 = t0 + (j + 1) * c.dt
             tlo = jnp.where((jnp.abs(_e_alpha(xs[2])) >= tol) & ~div_n, t1, tlo)
@@ -372,7 +388,7 @@ class FurutaEnv:
         obs, st, r, term, trunc, info = self.step(k_step, state, action, params)
         rp = params if reset_params is None else reset_params
         _, st_r = self.reset(k_reset, rp)
-        end = term | trunc
+        end = _shared(term | trunc, jnp.asarray(params.plant.g).dtype)
         st_out = jax.tree_util.tree_map(lambda a, b: jnp.where(end, a, b), st_r, st)
         # the observation of whichever state is kept (one evaluation; final_obs is dropped by
         # XLA where the caller does not use it)
