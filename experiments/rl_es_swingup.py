@@ -1,14 +1,14 @@
 """Proof that learning works: an ES-trained swing-up + balance policy against energy+LQG.
 
 1. Train: :func:`ripjax.env.train.train_es` (evosax OpenAI-ES, Adam step 0.03, centred
-   ranks, search std 0.05) of an MLP (6 -> 16 -> 16 -> 1, tanh) on the JAX env, task ``swingup``, plant ``rotpen``,
-   2048-count encoders, observation (cos, sin of both encoder angles, filtered finite-
-   difference velocities), 2 ms control period, 3 s episodes, 2 episodes per candidate,
-   population 128, 300 generations, seed 0. ``rotpen`` because the ``qube2`` preset's
-   pendulum damping is under re-identification and is too high for a swing-up today
-   (energy+LQG does not swing it up either, ``docs/results/exp5_requirements.md``).
-   ``--randomize`` draws every episode's plant from the thesis's mass ranges
-   (domain randomization).
+   ranks, search std 0.05) of an MLP (6 -> 16 -> 16 -> 1, tanh) on the JAX env, task ``swingup``, plant ``rotpen``
+   (``--preset qube2``: the identified QUBE-Servo 2, with its 2 ms input delay and the
+   shaft's dry friction; with this recipe the ES does not learn a swing-up there, see
+   ``docs/rl.md``), 2048-count encoders,
+   observation (cos, sin of both encoder angles, filtered finite-difference velocities),
+   2 ms control period, 3 s episodes, 2 episodes per candidate, population 128, 300
+   generations, seed 0. ``--randomize`` draws every episode's plant from the thesis's mass
+   ranges (domain randomization).
 2. Simulate: the learned policy as a ripjax controller
    (:func:`ripjax.env.policy_closed_loop`) in :func:`ripjax.rollout` (what ``ripjax
    simulate`` runs) from hanging on the nominal plant, 5 s, next to ``energy+lqg``.
@@ -25,7 +25,7 @@ Usage::
     python experiments/rl_es_swingup.py --randomize     # trained with domain randomization
     python experiments/rl_es_swingup.py --quick --out /tmp/x   # smoke run (seconds)
 
-Writes ``<out>/rl_es_swingup[_dr].{json,md}``, ``..._training.png``, ``..._swingup.png`` and the
+Writes ``<out>/rl_es_swingup[_PRESET][_dr].{json,md}``, ``..._training.png``, ``..._swingup.png`` and the
 policy's parameters ``..._policy.npz`` (default ``docs/results``).
 """
 
@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -55,7 +56,7 @@ from ripjax.env.policy import save_policy  # noqa: E402
 from ripjax.env.train import train_es  # noqa: E402
 from ripjax.sweep import run_sweep, wilson  # noqa: E402
 
-PRESET = "rotpen"
+DEFAULT_PRESET = "rotpen"  # the recipe's plant; its files have no preset suffix
 
 
 def thesis_masses() -> DistSpec:
@@ -72,13 +73,15 @@ def main(argv=None) -> int:
     ap.add_argument("--hidden", default="16,16", help="hidden layer sizes, comma-separated")
     ap.add_argument("--lr", type=float, default=0.03, help="Adam step of the ES mean")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--preset", default=DEFAULT_PRESET, help="the plant trained on and evaluated (default rotpen)")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "results")
     a = ap.parse_args(argv)
+    PRESET = a.preset
     q = a.quick
-    name = "rl_es_swingup" + ("_dr" if a.randomize else "")
+    name = "rl_es_swingup" + ("" if PRESET == DEFAULT_PRESET else f"_{PRESET}") + ("_dr" if a.randomize else "")
     out = a.out
     out.mkdir(parents=True, exist_ok=True)
-    t_all = time.perf_counter()
+    t_all, c_all, load0 = time.perf_counter(), time.process_time(), os.getloadavg()
 
     cfg = EnvConfig(task="swingup", max_steps=20 if q else 1500)
     env = FurutaEnv(cfg)
@@ -97,7 +100,7 @@ def main(argv=None) -> int:
     tr = train_es(env, params, generations=gens, popsize=popsize, episodes=episodes, hidden=hidden, lr=a.lr,
                   seed=a.seed, randomize=spec, chunk=20, progress_fn=progress)  # fmt: skip
     pol = tr.params
-    save_policy(out / f"{name}_policy.npz", pol)
+    save_policy(out / f"{name}_policy.npz", pol, cfg)
 
     # 2. simulate on the nominal plant, next to energy+lqg
     dur = 0.1 if q else 5.0
@@ -133,7 +136,8 @@ def main(argv=None) -> int:
                         "final_mean_fitness": tr.history["mean_fitness"][-1],
                         "final_mean_success": tr.history["mean_success"][-1], "history": tr.history},
            "nominal": nominal, "sweep": {"n": n, "dist": dist.names(), "seed": 1, "duration_s": dur, **sweeps},
-           "wall_s": time.perf_counter() - t_all}  # fmt: skip
+           "wall_s": time.perf_counter() - t_all, "cpu_s": time.process_time() - c_all,
+           "load_avg_before": load0, "load_avg_after": os.getloadavg()}  # fmt: skip
     (out / f"{name}.json").write_text(json.dumps(res, indent=1, default=float))
 
     fig, ax = plt.subplots(figsize=(6, 3.2))
@@ -192,7 +196,8 @@ def main(argv=None) -> int:
                      f"[{pct(r['wilson95'][0])}, {pct(r['wilson95'][1])}] |")  # fmt: skip
     lines += ["", "Swing-up time: the start of the first 1 s stretch within 30 deg of upright (the policy's "
               "`mode`); energy+LQG: the supervisor's first 1 s engagement of the LQG.",
-              f"Total wall time {res['wall_s']:.0f} s."]  # fmt: skip
+              f"Total: {res['wall_s']:.0f} s wall, {res['cpu_s']:.0f} s CPU (this process, all threads); "
+              f"load average {load0[0]:.1f} before, {res['load_avg_after'][0]:.1f} after (2 cores shared with other jobs)."]  # fmt: skip
     text = "\n".join(lines) + "\n"
     (out / f"{name}.md").write_text(text)
     print(text)

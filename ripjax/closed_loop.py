@@ -1,7 +1,9 @@
 """Closed loops by name, configured from one TOML table per component.
 
 Names: a stabilizer (``lqr``, ``lqg``, ``l1-lqg``), a swing-up (``energy``, ``pd``, ``ebpd``),
-or ``SWINGUP+STABILIZER`` (e.g. ``ebpd+l1-lqg``) for the switching supervisor.
+``SWINGUP+STABILIZER`` (e.g. ``ebpd+l1-lqg``) for the switching supervisor, or ``policy``: a
+policy trained on :mod:`ripjax.env` (its ``.npz`` file in ``[policy] file``), which swings
+up and balances by itself (it starts hanging where a start state is not given).
 
 Configuration (``ripjax simulate --print-config NAME`` prints the defaults as TOML):
 
@@ -20,6 +22,8 @@ table            keys
 ``[ebpd]``       as ``[pd]`` plus ``e_ref`` [J]
 ``[supervisor]`` ``alpha_switch``, ``alpha_release`` [rad], ``energy_frac``
 ``[sensor]``     ``noise_std`` (2, [rad]), ``counts_per_rev`` (0: no quantization)
+``[policy]``     ``file``: a policy written by ``ripjax.env.policy.save_policy`` (a path,
+                 relative to the working directory); its sample time is the file's
 ===============  ============================================================================
 
 The controllers' nominal model is the plant preset or file given alongside; robustness
@@ -73,6 +77,10 @@ __all__ = [
 
 STABILIZERS = ("lqr", "lqg", "l1-lqg")
 SWINGUPS = ("energy", "pd", "ebpd")
+# Closed loops built by a higher layer, looked up by name at build time ("module:function",
+# imported only then, so that this module does not depend on it):
+# ``function(model, cfg, source) -> (controller, gains, ctrl_dt)``.
+LOOP_BUILDERS = {"policy": "ripjax.env.policy:policy_from_config"}
 
 
 class ConfigError(ValueError):
@@ -103,6 +111,8 @@ class ClosedLoop(NamedTuple):
 
 def parse_name(name: str) -> tuple[str | None, str | None]:
     """``(swingup, stabilizer)`` of a closed-loop name; either may be None."""
+    if name in LOOP_BUILDERS:  # a learned policy swings up and balances: both roles
+        return name, name
     parts = name.split("+")
     if len(parts) == 1:
         (p,) = parts
@@ -114,11 +124,13 @@ def parse_name(name: str) -> tuple[str | None, str | None]:
         return parts[0], parts[1]
     raise ConfigError(
         f"unknown controller {name!r}: use a stabilizer ({', '.join(STABILIZERS)}), a swing-up "
-        f"({', '.join(SWINGUPS)}) or SWINGUP+STABILIZER, e.g. ebpd+l1-lqg"
+        f"({', '.join(SWINGUPS)}), SWINGUP+STABILIZER, e.g. ebpd+l1-lqg, or a trained {', '.join(LOOP_BUILDERS)}"
     )
 
 
 def _tables_for(name: str) -> list[str]:
+    if name in LOOP_BUILDERS:
+        return ["timing", name, "sensor"]
     sw, st = parse_name(name)
     t = ["timing"]
     if st is not None:
@@ -163,6 +175,7 @@ def default_config(model: PlantParams, name: str, preset_name: str | None = None
         "ebpd": {**THESIS_PD, "e_ref": e_up},
         "supervisor": {"alpha_switch": math.pi / 6, "alpha_release": math.pi / 4, "energy_frac": 0.5},
         "sensor": {"noise_std": [0.0, 0.0], "counts_per_rev": 0.0},
+        "policy": {"file": ""},
     }
     if preset_name == "qube2":
         full["energy"].update(mu=3.0 * a_max / e_up, e_ref=1.03 * e_up)
@@ -175,6 +188,7 @@ def default_config(model: PlantParams, name: str, preset_name: str | None = None
 _VECTORS = {("lqr", "Q"): 4, ("kalman", "Vd"): 4, ("kalman", "Vn"): 2, ("l1", "Q"): 4, ("sensor", "noise_std"): 2}
 _BOOLS = {("lqr", "discrete")}
 _STRINGS = {("l1", "law"): ("gradient", "pwc")}
+_PATHS = {("policy", "file")}
 _NONNEG = {("energy", "k_c"), ("energy", "k_cd"), ("sensor", "counts_per_rev"), ("energy", "e_ref"), ("ebpd", "e_ref")}
 
 
@@ -199,6 +213,10 @@ def merge_config(base: dict, override: dict, *, source: str = "config") -> dict:
 
 
 def _check_value(where: str, tk: tuple[str, str], v):
+    if tk in _PATHS:
+        if not isinstance(v, str) or not v:
+            raise ConfigError(f"{where} must be a file path (a non-empty string), got {v!r}")
+        return v
     if tk in _BOOLS:
         if not isinstance(v, bool):
             raise ConfigError(f"{where} must be true or false, got {v!r}")
@@ -311,6 +329,17 @@ def build(name: str, model: PlantParams, config: dict | None = None, *, preset_n
     if config:
         cfg = merge_config(cfg, config, source=source)
     ts = cfg["timing"]["ctrl_dt"]
+    if name in LOOP_BUILDERS:
+        import importlib
+
+        mod, fn = LOOP_BUILDERS[name].split(":")
+        ctrl, g, ts_own = getattr(importlib.import_module(mod), fn)(model, cfg, source)
+        asked = (config or {}).get("timing", {}).get("ctrl_dt")
+        if asked is not None and abs(float(asked) - ts_own) > 1e-12 * ts_own:
+            raise ConfigError(f"{source}: timing.ctrl_dt = {asked} s, but the {name} runs at its own sample time "
+                              f"{ts_own} s (leave timing.ctrl_dt out)")  # fmt: skip
+        cfg["timing"]["ctrl_dt"] = ts = ts_own
+        return ClosedLoop(name=name, controller=ctrl, gains=g, ctrl_dt=ts, sensor=_sensor(cfg), config=cfg)
     sw, st = parse_name(name)
     if st is not None:
         c_st, g_st = _stabilizer(st, model, cfg, ts)
@@ -328,8 +357,11 @@ def build(name: str, model: PlantParams, config: dict | None = None, *, preset_n
         ctrl, g = c_st, g_st
     else:
         ctrl, g = c_sw, g_sw
+    return ClosedLoop(name=name, controller=ctrl, gains=g, ctrl_dt=ts, sensor=_sensor(cfg), config=cfg)
+
+
+def _sensor(cfg: dict) -> Sensor | None:
     sc = cfg["sensor"]
-    sensor = None
     if any(v > 0 for v in sc["noise_std"]) or sc["counts_per_rev"] > 0:
-        sensor = Sensor(noise_std=jnp.asarray(sc["noise_std"]), counts_per_rev=jnp.asarray(sc["counts_per_rev"]))
-    return ClosedLoop(name=name, controller=ctrl, gains=g, ctrl_dt=ts, sensor=sensor, config=cfg)
+        return Sensor(noise_std=jnp.asarray(sc["noise_std"]), counts_per_rev=jnp.asarray(sc["counts_per_rev"]))
+    return None

@@ -1,6 +1,7 @@
 """The functional JAX env against the simulator (ripjax.rollout) and against closed forms."""
 
 import functools
+import json
 
 import jax
 import jax.numpy as jnp
@@ -10,7 +11,7 @@ import pytest
 import ripjax
 from ripjax.controllers import Controller
 from ripjax.env import EnvConfig, FurutaEnv, policy_closed_loop, randomizer, sample_params
-from ripjax.env.policy import init_mlp, mlp_apply
+from ripjax.env.policy import init_mlp, mlp_apply, read_policy, save_policy
 from ripjax.sensors import Sensor
 
 
@@ -178,12 +179,22 @@ def test_config_and_params_errors():
         FurutaEnv().default_params(noise_std=(1e-3, 1e-3))
     with pytest.raises(ValueError, match="noise_std"):
         FurutaEnv(EnvConfig(sensor_noise=True)).default_params(noise_std=(-1.0, 0.0))
+    from ripjax.closed_loop import ConfigError, build
+
+    with pytest.raises(ConfigError, match="policy.file must name"):
+        build("policy", ripjax.preset("rotpen"))
+    with pytest.raises(ConfigError, match="policy.file 'nope.npz' is not a file"):
+        build("policy", ripjax.preset("rotpen"), {"policy": {"file": "nope.npz"}})
+    with pytest.raises(ConfigError, match="policy.file must be a file path"):
+        build("policy", ripjax.preset("rotpen"), {"policy": {"file": 3}})
     with pytest.raises(ValueError, match="'delay' must be in"):
         FurutaEnv(EnvConfig(ctrl_every=1)).default_params("qube2")  # 2 ms delay > 1 ms sample
 
 
-def test_policy_controller_sees_what_the_env_shows(rotpen):
-    """A policy in ripjax.rollout (policy_closed_loop) drives the plant exactly as in the env."""
+def test_policy_controller_sees_what_the_env_shows(rotpen, tmp_path, capsys):
+    """A policy in ripjax.rollout drives the plant exactly as in the env: through
+    policy_closed_loop, through its file as the closed-loop name ``policy`` of
+    closed_loop.build, and in ``ripjax simulate --controller policy --config``."""
     cfg = EnvConfig(max_steps=300, delay=True, theta_limit=100.0)
     env = FurutaEnv(cfg)
     params = env.default_params(plant=rotpen, dtype=jnp.float64)
@@ -205,3 +216,24 @@ def test_policy_controller_sees_what_the_env_shows(rotpen):
     np.testing.assert_allclose(res.trajectory.u, np.clip(us, -10, 10), atol=1e-9)
     np.testing.assert_allclose(res.x_final, st.x, atol=1e-9)
     assert np.ptp(us) > 0.5  # the policy did react to what it saw
+    # the policy file (weights + the env's settings: delay, filter, sample time) as a closed loop
+    save_policy(tmp_path / "p.npz", pol, cfg)
+    toml = tmp_path / "p.toml"
+    toml.write_text(f'[policy]\nfile = "{tmp_path / "p.npz"}"\n[sensor]\ncounts_per_rev = 2048.0\n')
+    built = ripjax.closed_loop.build("policy", rotpen, ripjax.closed_loop.load_config(toml), source=str(toml))
+    assert built.ctrl_dt == cfg.ctrl_dt and ripjax.closed_loop.parse_name("policy") == ("policy", "policy")
+    res_b = ripjax.rollout(rotpen, built.controller, built.gains, x0, built.rollout_config(cfg.duration, save_every=1),
+                           sensor=built.sensor)  # fmt: skip
+    np.testing.assert_allclose(res_b.trajectory.u, np.clip(us, -10, 10), atol=1e-9)
+    from ripjax.cli import main
+
+    x0_arg = ",".join(str(float(v)) for v in x0)
+    assert main(["simulate", "--preset", "rotpen", "--controller", "policy", "--config", str(toml), "--x0", x0_arg,
+                 "--duration", str(cfg.duration), "--json"]) == 0  # fmt: skip
+    out = json.loads(capsys.readouterr().out)
+    np.testing.assert_allclose(out["x_final"], st.x, atol=1e-9)
+    with pytest.raises(ripjax.closed_loop.ConfigError, match="own sample time 0.002 s"):
+        ripjax.closed_loop.build("policy", rotpen, {"policy": {"file": str(tmp_path / "p.npz")}, "timing": {"ctrl_dt": 1e-3}})
+    save_policy(tmp_path / "q.npz", pol, EnvConfig(obs="angles"))
+    with pytest.raises(ValueError, match="takes 6 inputs, the 'angles' observation has 4"):
+        read_policy(tmp_path / "q.npz")

@@ -26,6 +26,29 @@ def test_check_env_passes(env_id):
     assert env.action_space.high[0] == pytest.approx(10.0)
 
 
+def test_make_without_importing_ripjax_env_first():
+    """A fresh interpreter: ``import ripjax`` does not import Gymnasium, and
+    ``gymnasium.make("ripjax.env:ripjax/FurutaSwingUp-v0")`` (Gymnasium's ``module:id`` form,
+    its way to load a third party's registrations since 1.0 dropped the entry-point plugins)
+    imports and registers ripjax's envs itself."""
+    import subprocess
+    import sys
+
+    code = ("import sys, ripjax; assert 'gymnasium' not in sys.modules, 'import ripjax imported gymnasium'; "
+            "import gymnasium; assert 'ripjax.env' not in sys.modules; "
+            "e = gymnasium.make('ripjax.env:ripjax/FurutaSwingUp-v0', preset='rotpen'); "
+            "b = gymnasium.make('ripjax/FurutaBalance-v0'); "
+            "print(type(e.unwrapped).__name__, e.unwrapped.jax_env.config.task, b.unwrapped.jax_env.config.task)")  # fmt: skip
+    import os
+    from pathlib import Path
+
+    root = str(Path(__file__).resolve().parents[1])  # this checkout's ripjax, whatever is installed
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["FurutaGymEnv", "swingup", "balance"]
+
+
 def test_seeding_is_reproducible_and_keys_differ():
     e = FurutaGymEnv("balance", "rotpen")
     o1, _ = e.reset(seed=3)

@@ -15,12 +15,23 @@ policy's parameters. ``record()["mode"]`` is 1 while the measured pendulum is wi
 rollout's ``swingup_time`` (the start of the first stretch of 1 s inside it) means what it
 means for the supervisor's loops. :func:`policy_closed_loop` makes a
 :class:`~ripjax.closed_loop.ClosedLoop` of it for the sweep and the recordings.
+
+A policy file (:func:`save_policy`, ``.npz``) holds the weights and the settings of the env
+it was trained on (``env_config``: the observation, its velocity filter and delay, the
+sample time), so that the closed-loop name ``policy`` with ``[policy] file = "FILE.npz"``
+(:func:`policy_from_config`, through :func:`ripjax.closed_loop.build`) rebuilds the
+controller for ``ripjax simulate``, ``ripjax sweep`` and everything else that takes a
+closed-loop name and ``--config``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import json
 import math
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -32,7 +43,7 @@ from ..sensors import Sensor
 from .core import EnvConfig, obs_size
 
 __all__ = ["init_mlp", "mlp_apply", "obs_scale", "policy_controller", "policy_closed_loop", "sweep_policy", "count_params",
-           "save_policy", "load_policy"]
+           "save_policy", "load_policy", "read_policy", "policy_from_config"]
 
 
 def obs_scale(kind: str) -> np.ndarray:
@@ -52,17 +63,59 @@ def init_mlp(key, obs_kind: str, hidden=(32, 32), v_scale: float = 10.0, dtype=j
     return {"layers": layers, "v_scale": jnp.asarray(v_scale, dtype)}
 
 
-def save_policy(path, params) -> None:
-    """Write an MLP policy's parameters to ``path`` (``.npz``: ``W0, b0, W1, ..., v_scale``)."""
+def save_policy(path, params, config: EnvConfig | None = None) -> None:
+    """Write an MLP policy's parameters to ``path`` (``.npz``: ``W0, b0, W1, ..., v_scale``)
+    and, with ``config``, the env's settings it was trained with (``env_config``, JSON)."""
     arrays = {f"W{i}": np.asarray(W) for i, (W, _) in enumerate(params["layers"])}
     arrays |= {f"b{i}": np.asarray(b) for i, (_, b) in enumerate(params["layers"])}
+    if config is not None:
+        arrays["env_config"] = np.asarray(json.dumps(dataclasses.asdict(config)))
     np.savez(path, v_scale=np.asarray(params["v_scale"]), **arrays)
+
+
+def read_policy(path, dtype=jnp.float32):
+    """``(params, config)`` of a policy file: the weights (:func:`load_policy`) and the
+    :class:`~ripjax.env.core.EnvConfig` it was trained with (the default ``EnvConfig()``
+    for a file written without one). Raises ``ValueError`` naming the file otherwise."""
+    params = load_policy(path, dtype)
+    with np.load(path) as z:
+        if "env_config" not in z.files:
+            return params, EnvConfig()
+        try:
+            fields = json.loads(str(z["env_config"]))
+            config = EnvConfig(**fields)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{path}: env_config is not an EnvConfig ({e})") from None
+    n_in = int(np.shape(params["layers"][0][0])[0])
+    if n_in != obs_size(config.obs):
+        raise ValueError(f"{path}: the first layer takes {n_in} inputs, the {config.obs!r} observation has "
+                         f"{obs_size(config.obs)}")  # fmt: skip
+    return params, config
+
+
+def policy_from_config(model, cfg: dict, source: str = "config"):
+    """The builder of the closed-loop name ``policy`` (:data:`ripjax.closed_loop.LOOP_BUILDERS`):
+    ``(controller, gains, ctrl_dt)`` of the policy file ``cfg["policy"]["file"]``.
+    ``model`` (the nominal plant) is not used: the policy's model is its training."""
+    from ..closed_loop import ConfigError
+
+    del model
+    f = cfg["policy"]["file"]
+    if not f:
+        raise ConfigError(f'{source}: policy.file must name the policy\'s .npz file ([policy] file = "policy.npz")')
+    if not Path(f).is_file():
+        raise ConfigError(f"{source}: policy.file {f!r} is not a file")
+    try:
+        params, config = read_policy(f, jnp.float64)
+    except (ValueError, OSError, KeyError) as e:
+        raise ConfigError(f"{source}: policy.file: {e}") from None
+    return policy_controller(config), params, config.ctrl_dt
 
 
 def load_policy(path, dtype=jnp.float32):
     """An MLP policy written by :func:`save_policy` (e.g. ``docs/results/rl_es_swingup_policy.npz``)."""
     with np.load(path) as z:
-        n = sum(1 for k in z.files if k.startswith("W"))
+        n = sum(1 for k in z.files if k.startswith("W") and k[1:].isdigit())
         if n == 0 or "v_scale" not in z.files or any(f"b{i}" not in z.files for i in range(n)):
             raise ValueError(f"{path}: not a policy file (expected W0, b0, ..., v_scale)")
         layers = [(jnp.asarray(z[f"W{i}"], dtype), jnp.asarray(z[f"b{i}"], dtype)) for i in range(n)]
@@ -128,7 +181,7 @@ def policy_controller(config: EnvConfig, engage_angle: float = math.pi / 6) -> C
 
 
 def policy_closed_loop(params, config: EnvConfig, *, noise_std=(0.0, 0.0), counts_per_rev: float = 2048.0,
-                       name: str = "mlp-policy") -> ClosedLoop:  # fmt: skip
+                       name: str = "policy") -> ClosedLoop:  # fmt: skip
     """A :class:`~ripjax.closed_loop.ClosedLoop` of the policy: controller, gains (the
     policy's parameters), ``ctrl_dt`` and the encoder model the env used (2048 counts,
     ``noise_std``). For :func:`ripjax.rollout` use ``loop.controller``, ``loop.gains``,
@@ -143,18 +196,20 @@ def sweep_policy(params, config: EnvConfig, model, dist, *, n: int, seed: int = 
     """``ripjax.sweep.run_sweep`` of the policy (the summary dict; see ``docs/sweeps.md``).
 
     The sweep picks the start states that a distribution file leaves out by the loop's
-    name (hanging for a swing-up, +-15.66 deg for a stabilizer); a policy for
-    ``task="swingup"`` runs under the name ``"energy"`` for that choice and ``"lqr"`` for
-    ``"balance"``, and the summary's ``controller`` is set back to the policy's name."""
+    name: a ``task="swingup"`` policy runs as ``policy`` (hanging starts, as a swing-up);
+    a ``"balance"`` one under the stand-in name ``"lqr"`` (+-15.66 deg), with the summary's
+    ``controller`` set back to ``policy``, and no files (``out`` is refused: they would name
+    the stand-in)."""
     from ..sweep import run_sweep
 
+    loop = policy_closed_loop(params, config, noise_std=noise_std, counts_per_rev=counts_per_rev, name="policy")
+    if config.task == "swingup":
+        return run_sweep(loop, model, dist, n=n, seed=seed, duration=duration, dt=config.dt, dtype=dtype, **kw)
     if "out" in kw:
-        raise ValueError("sweep_policy: out is not supported (the files would name the stand-in); save the returned summary")
-    loop = policy_closed_loop(params, config, noise_std=noise_std, counts_per_rev=counts_per_rev)
-    stand_in = "energy" if config.task == "swingup" else "lqr"
-    res = run_sweep(loop._replace(name=stand_in), model, dist, n=n, seed=seed, duration=duration, dt=config.dt,
+        raise ValueError("sweep_policy: out is not supported for a balance policy (the files would name the stand-in); "
+                         "save the returned summary")  # fmt: skip
+    res = run_sweep(loop._replace(name="lqr"), model, dist, n=n, seed=seed, duration=duration, dt=config.dt,
                     dtype=dtype, **kw)  # fmt: skip
     if res is not None:
         res["setup"]["controller"] = loop.name
     return res
-

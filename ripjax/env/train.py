@@ -72,6 +72,7 @@ def train_es(
     seed: int = 0,
     randomize=None,
     chunk: int = 10,
+    out_scale: float = 0.1,
     progress_fn: Callable[[int, dict], None] | None = None,
 ) -> TrainResult:
     """Train an MLP policy with OpenAI-ES (evosax ``Open_ES``, Adam, centred ranks).
@@ -79,7 +80,9 @@ def train_es(
     ``params``: the nominal env params (float32 recommended); ``randomize``: a
     :class:`~ripjax.distributions.ResolvedSpec` (:func:`ripjax.env.randomizer`) to draw
     every episode's plant from, or None; ``popsize`` (even), ``episodes`` per candidate,
-    ``hidden`` layer sizes, ``sigma`` the search std, ``lr`` Adam's step.
+    ``hidden`` layer sizes, ``sigma`` the search std, ``lr`` Adam's step, ``out_scale``
+    the initial output layer's scale (:func:`~ripjax.env.policy.init_mlp`: 0.1 starts near
+    zero voltage; a plant whose arm barely moves at a few volts needs a bolder start).
     """
     import optax
     from evosax.algorithms import Open_ES
@@ -90,15 +93,15 @@ def train_es(
             raise ValueError(f"train_es: {name} must be an integer >= {lo}, got {v!r}")
     if popsize % 2:
         raise ValueError(f"train_es: popsize must be even (antithetic sampling), got {popsize}")
-    if not (sigma > 0 and lr > 0):
-        raise ValueError(f"train_es: sigma and lr must be > 0, got sigma={sigma}, lr={lr}")
+    if not (sigma > 0 and lr > 0 and out_scale > 0):
+        raise ValueError(f"train_es: sigma, lr and out_scale must be > 0, got sigma={sigma}, lr={lr}, out_scale={out_scale}")
 
     key = jax.random.key(seed)
     k_init, k_es, key = jax.random.split(key, 3)
     v_max = float(np.asarray(params.plant.V_max))
     dt = jnp.asarray(params.plant.g).dtype
     # the ES runs in float64 (evosax's state is float64 under x64), the episodes in the env's dtype
-    p0 = init_mlp(k_init, env.config.obs, hidden, v_scale=v_max, dtype=jnp.float64)
+    p0 = init_mlp(k_init, env.config.obs, hidden, v_scale=v_max, dtype=jnp.float64, out_scale=out_scale)
     layers0 = p0["layers"]
     es = Open_ES(population_size=popsize, solution=layers0, optimizer=optax.adam(lr),
                  std_schedule=optax.constant_schedule(sigma))  # fmt: skip
