@@ -217,7 +217,7 @@ def _shared(flag, dtype):
     on CPU copies cheap producers into every consumer kernel, but not a ``sqrt``). The
     divergence flag feeds the four state selects and the band test of every plant step,
     the end-of-episode flag the ~13 selects of the auto-reset: without it each select
-    recomputes the whole test (24 % of a 4096-env step, ``experiments/bench_env.py``)."""
+    recomputes the whole test (before/after: ``docs/results/bench_env.md``)."""
     return jnp.sqrt(jnp.where(flag, jnp.ones((), dtype), jnp.zeros((), dtype))) > 0.5
 
 
