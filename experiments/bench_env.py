@@ -272,6 +272,7 @@ def main(argv=None) -> int:
     env = FurutaEnv(c)
     params = env.default_params(plant=p)
     sizes = (1, 128) if a.quick else (1, 64, 4096)  # quick: fewer compilations (128 still splits over devices)
+    jax_sizes = (128,) if a.quick else sizes  # quick: the JAX engines' 1-env compilations left out
     scale = 0.002 if a.quick else 1.0
     T_jax = {1: 20000, 64: 20000, 128: 20000, 4096: 2000}
     T_gym = {1: 3000, 64: 2000, 128: 2000, 4096: 300}
@@ -292,14 +293,14 @@ def main(argv=None) -> int:
     if a.baseline:
         Env0, Cfg0 = baseline_env_class(a.baseline)
         base_env = Env0(Cfg0())
-    for n in sizes:
+    for n in jax_sizes:
         T = max(10, int(T_jax[n] * scale))
         w, cp, nd = jax_rate(env, params, n, T)
         row("jax-env", n, n * T, w, cp, nd)
         if base_env is not None:  # the same program on the baseline's env, right after
             w, cp, nd = jax_rate(base_env, params, n, T)
             row(f"jax-env@{a.baseline}", n, n * T, w, cp, nd)
-    for n in sizes:
+    for n in jax_sizes:
         T = max(5, int(T_gym[n] * scale))
         w, cp = gym_vector_rate(a.preset, n, T)
         row("gym-vector", n, n * T, w, cp, 1)
@@ -339,7 +340,7 @@ def main(argv=None) -> int:
         lines.append(f"Before/after in this run (`--baseline {a.baseline}`): " + "; ".join(
             f"{n} envs {b0[n]['steps_per_s'] / 1e6:.2f} -> {jx[n]['steps_per_s'] / 1e6:.2f} M/s wall, "
             f"{(b0[n]['steps_per_s_cpu'] or 0) / 1e6:.2f} -> {(jx[n]['steps_per_s_cpu'] or 0) / 1e6:.2f} M/s cpu"
-            for n in sizes) + ".")  # fmt: skip
+            for n in jax_sizes) + ".")  # fmt: skip
     text = "\n".join(lines) + "\n"
     a.out.mkdir(parents=True, exist_ok=True)
     import json

@@ -42,6 +42,9 @@ def _env_run(env, params, x0, actions, key):
     return (jnp.concatenate([st.x[None], xs]), jnp.concatenate([st.y[None], ys]), r, te, succ)
 
 
+_ENV_RUN = jax.jit(_env_run, static_argnums=0)  # one compilation per env config, shared by the calls
+
+
 @pytest.mark.parametrize("preset,noise", [("rotpen", False), ("qube2", True)])
 def test_env_agrees_with_rollout_step_for_step(preset, noise):
     """Same actions, same keys: the env's states and encoder readings are the rollout's
@@ -57,7 +60,7 @@ def test_env_agrees_with_rollout_step_for_step(preset, noise):
     actions = jnp.asarray(12.0 * np.sign(np.sin(2 * np.pi * 1.3 * t)) + np.random.default_rng(0).uniform(-2, 2, n))
     x0 = jnp.array([0.1, 0.0, 0.2, -0.5])
     key = jax.random.key(7)
-    xs, ys, _, te, succ = jax.jit(_env_run, static_argnums=0)(env, params, x0, actions, key)
+    xs, ys, _, te, succ = _ENV_RUN(env, params, x0, actions, key)
     rc = ripjax.RolloutConfig(duration=n * cfg.ctrl_dt, dt=cfg.dt, ctrl_every=cfg.ctrl_every, save_every=1)
     sensor = Sensor(noise_std=jnp.asarray(ns), counts_per_rev=jnp.asarray(2048.0))
     res = ripjax.rollout(plant, _replay(), {"u": actions}, x0, rc, key=key, sensor=sensor)
@@ -83,12 +86,12 @@ def test_success_flag_is_the_rollouts_metric(rotpen):
     rc = ripjax.RolloutConfig(duration=cfg.duration, dt=cfg.dt, ctrl_every=cfg.ctrl_every, save_every=1)
     res = ripjax.rollout(rotpen, loop.controller, loop.gains, x0, rc)
     # replay the LQR's applied voltages in the env
-    xs, _, _, _, succ = _env_run(env, params, x0, res.trajectory.u, jax.random.key(0))
+    xs, _, _, _, succ = _ENV_RUN(env, params, x0, res.trajectory.u, jax.random.key(0))
     np.testing.assert_allclose(xs[-1], res.x_final, atol=1e-10)
     assert bool(res.metrics.success) and bool(succ[-1])
     zero = jnp.zeros(cfg.max_steps)
     res0 = ripjax.rollout(rotpen, _replay(), {"u": zero}, x0, rc)
-    _, _, _, _, succ0 = _env_run(env, params, x0, zero, jax.random.key(0))
+    _, _, _, _, succ0 = _ENV_RUN(env, params, x0, zero, jax.random.key(0))
     assert not bool(res0.metrics.success) and not bool(succ0[-1])
 
 
@@ -153,7 +156,7 @@ def test_vmap_over_randomized_params_and_reset_distribution(rotpen):
     env = FurutaEnv(EnvConfig(task="balance"))
     base = env.default_params(plant=rotpen)
     spec = randomizer("thesis", rotpen)
-    params, ok = sample_params(jax.random.key(0), spec, 256, base)
+    params, ok = jax.jit(lambda k, b: sample_params(k, spec, 256, b))(jax.random.key(0), base)
     assert params.plant.m_p.shape == (256,) and bool(jnp.all(ok))
     m = np.asarray(params.plant.m_p)
     assert m.min() >= 0.005 and m.max() <= 2.5 and np.std(np.log(m)) > 1.0  # log-uniform over 500:1
