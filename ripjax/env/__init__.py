@@ -7,7 +7,12 @@
 - :mod:`ripjax.env.train`: evolution-strategy training (evosax; the ``rl`` extra);
 - :mod:`ripjax.env.gym`: Gymnasium wrappers (the ``rl`` extra), registered on import of
   this package when Gymnasium is installed: ``ripjax/FurutaSwingUp-v0`` and
-  ``ripjax/FurutaBalance-v0``.
+  ``ripjax/FurutaBalance-v0`` (without an import of ours:
+  ``gymnasium.make("ripjax.env:ripjax/FurutaSwingUp-v0")``, see :mod:`ripjax.env.registration`).
+
+A trained policy's file is the closed-loop name ``policy`` (``[policy] file = ...``) of
+:func:`ripjax.closed_loop.build`, so ``ripjax simulate`` and ``ripjax sweep`` run it
+(:func:`ripjax.env.policy.policy_from_config`).
 """
 
 from .core import OBS_KINDS, TASKS, EnvConfig, EnvParams, EnvState, FurutaEnv
