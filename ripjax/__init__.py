@@ -8,37 +8,79 @@ Conventions: state ``x = (theta, theta_dot, alpha, alpha_dot)`` [rad, rad/s], ``
 hanging down, ``alpha = pi`` upright; input: motor voltage [V], clipped to ``+-V_max``.
 """
 
-import jax as _jax
-
-_jax.config.update("jax_enable_x64", True)
-
-from . import controllers, dynamics, linear, params  # noqa: E402
-from . import data  # noqa: E402  (rig logs: ripjax.data.load_log, Log)
-from .controllers import Controller, Observation, open_loop, parse_input_spec  # noqa: E402
-from .dynamics import (  # noqa: E402
-    accelerations,
-    motor_torque,
-    pendulum_energy,
-    total_energy,
-    vector_field,
-    wrap_angle,
-)
-from .integrate import rk4_step  # noqa: E402
-from .linear import LinearModel, analytic_linearization, ctrb_rank, linearize, obsv_rank  # noqa: E402
-from .params import (  # noqa: E402
-    PRESETS,
-    ParamsError,
-    PlantParams,
-    load_params,
-    params_from_dict,
-    params_to_dict,
-    preset,
-)
-from .batch import rollout_batch  # noqa: E402
-from .engine import Metrics, RolloutConfig, RolloutResult, Trajectory, rollout  # noqa: E402
-from .sensors import Sensor  # noqa: E402
+import importlib as _importlib
+import importlib.util  # noqa: F401  (find_spec, for the hook and the lazy submodules)
+import sys as _sys
 
 __version__ = "0.1.0"
+
+# Public name -> the submodule that holds it. Loaded on first use (PEP 562), so that
+# ``import ripjax`` (and ``ripjax --help``) costs no JAX import until something needs it.
+_LAZY = {
+    "Controller": "controllers", "Observation": "controllers", "open_loop": "controllers",
+    "parse_input_spec": "controllers",
+    "accelerations": "dynamics", "motor_torque": "dynamics", "pendulum_energy": "dynamics",
+    "total_energy": "dynamics", "vector_field": "dynamics", "wrap_angle": "dynamics",
+    "rk4_step": "integrate",
+    "LinearModel": "linear", "analytic_linearization": "linear", "ctrb_rank": "linear",
+    "linearize": "linear", "obsv_rank": "linear",
+    "PRESETS": "params", "ParamsError": "params", "PlantParams": "params", "load_params": "params",
+    "params_from_dict": "params", "params_to_dict": "params", "preset": "params",
+    "rollout_batch": "batch",
+    "Metrics": "engine", "RolloutConfig": "engine", "RolloutResult": "engine", "Trajectory": "engine",
+    "rollout": "engine",
+    "Sensor": "sensors",
+}
+
+
+def _enable_x64_when_jax_loads() -> None:
+    """``jax_enable_x64`` on, now if JAX is loaded, else right after it is first imported.
+
+    A one-shot import hook wraps JAX's module loader: JAX's config then holds float64
+    before any ripjax (or user) code can create an array, exactly as an eager
+    ``jax.config.update`` at ``import ripjax`` did, without importing JAX here.
+    """
+    if "jax" in _sys.modules:
+        _sys.modules["jax"].config.update("jax_enable_x64", True)
+        return
+
+    class _X64Hook:
+        @staticmethod
+        def find_spec(name, path=None, target=None):
+            if name != "jax":
+                return None
+            _sys.meta_path.remove(_X64Hook)
+            spec = _importlib.util.find_spec("jax")
+            if spec is None or spec.loader is None:
+                return spec
+            exec_module = spec.loader.exec_module
+
+            def exec_then_enable(module):
+                exec_module(module)
+                module.config.update("jax_enable_x64", True)
+
+            spec.loader.exec_module = exec_then_enable
+            return spec
+
+    _sys.meta_path.insert(0, _X64Hook)
+
+
+_enable_x64_when_jax_loads()
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        value = getattr(_importlib.import_module(f".{_LAZY[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    if not name.startswith("_") and _importlib.util.find_spec(f"{__name__}.{name}") is not None:
+        return _importlib.import_module(f".{name}", __name__)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))
+
 
 __all__ = [
     "Controller",

@@ -22,7 +22,7 @@ PACKAGES = ("ripjax", "tuning")
 # docs/architecture.md, lowest layer first. An entry is a module or package (with its
 # submodules); ``ripjax`` is the package face alone. Modules not listed are not checked.
 LAYERS = [
-    ("ripjax.params", "ripjax.fastmath", "ripjax.sensors", "ripjax.data", "ripjax.io"),
+    ("ripjax.params", "ripjax.fastmath", "ripjax.sensors", "ripjax.data", "ripjax.io", "ripjax.compile_cache"),
     ("ripjax.dynamics", "ripjax.reference", "ripjax.distributions", "ripjax.viz"),
     ("ripjax.integrate", "ripjax.linear", "ripjax.riccati"),
     ("ripjax.controllers",),

@@ -11,6 +11,7 @@ arguments exit with status 2 and a one-line ``ripjax: error: ...`` message namin
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import os
 import re
@@ -22,6 +23,10 @@ from ._common import Parser, run_reporting_errors
 __all__ = ["main"]
 
 SUBCOMMANDS = ("params", "model", "simulate", "viz", "sweep", "tune", "identify", "export")  # modules here, in ``ripjax --help`` order
+
+# subcommands that compile JAX programs: the process turns on the persistent compilation
+# cache (ripjax.compile_cache) before running one (tune also unless --no-cache, in-process too)
+COMPILING = ("model", "simulate", "viz", "sweep", "identify", "export")
 
 
 _NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|nan)$", re.IGNORECASE)
@@ -55,9 +60,20 @@ def _version() -> str:
         return __version__
 
 
+class _VersionAction(argparse.Action):
+    """``--version``, looked up only when asked for (``importlib.metadata`` costs ~0.1 s)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0,
+                         help=help or "show program's version number and exit")  # fmt: skip
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser.exit(message=f"ripjax {_version()}\n")
+
+
 def _build_parser() -> Parser:
     parser = Parser(prog="ripjax", description="Rotary inverted (Furuta) pendulum: model, simulate, tune.")
-    parser.add_argument("--version", action="version", version=f"ripjax {_version()}")
+    parser.add_argument("--version", action=_VersionAction)
     sub = parser.add_subparsers(dest="command", parser_class=Parser)
     for name in SUBCOMMANDS:
         importlib.import_module(f".{name}", __name__).add_parser(sub)
@@ -71,6 +87,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(_join_negative_values(list(sys.argv[1:] if argv is None else argv)))
         if args.command is None:
             return parser.print_help() or 0  # print_help returns None
+        if argv is None and args.command in COMPILING:  # the command itself, not a test calling main()
+            from ..compile_cache import enable
+
+            enable()
         return args.func(args)
 
     if argv is None:

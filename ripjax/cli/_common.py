@@ -24,25 +24,37 @@ class Parser(argparse.ArgumentParser):
         raise CliError(message)
 
 
+def _user_error_types() -> tuple:
+    """The user-error types that can have been raised: :class:`CliError` and those of
+    the library modules already loaded (a module that was never imported raised nothing;
+    importing ``closed_loop`` just to name its error would import JAX for ``--help``)."""
+    types = [CliError]
+    for module, name in (("ripjax.params", "ParamsError"), ("ripjax.closed_loop", "ConfigError"),
+                         ("ripjax.io", "OutputError")):  # fmt: skip
+        if module in sys.modules:
+            types.append(getattr(sys.modules[module], name))
+    return tuple(types)
+
+
 def run_reporting_errors(func, args) -> int:
     """``func(args)``; a user error (bad argument, parameter or config file, an output path
     that cannot be written, a file-system error) is printed as ``ripjax: error: ...`` on
     stderr and gives exit status 2; Ctrl-C gives one line and exit status 130."""
-    from ..closed_loop import ConfigError
-    from ..io import OutputError, os_error_message
-    from ..params import ParamsError
-
     try:
         return func(args)
-    except (CliError, ParamsError, ConfigError, OutputError) as e:
-        print(f"ripjax: error: {e}", file=sys.stderr)
-        return 2
-    except OSError as e:
-        print(f"ripjax: error: {os_error_message(e)}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print("\nripjax: interrupted", file=sys.stderr)
         return 130
+    except Exception as e:
+        if isinstance(e, _user_error_types()):
+            print(f"ripjax: error: {e}", file=sys.stderr)
+            return 2
+        if isinstance(e, OSError):
+            from ..io import os_error_message
+
+            print(f"ripjax: error: {os_error_message(e)}", file=sys.stderr)
+            return 2
+        raise
 
 
 # ------------------------------------------------------------------ the plant

@@ -33,18 +33,20 @@ from ..io import atomic_write_text
 from ._common import (CliError, add_plant_args, check_interrupt, add_recording_args, closed_loop, int_at_least, plant, positive_float,
                       preset_name, recording_path, sweep_sample)  # fmt: skip
 
+# ``ripjax.distributions.DIST_PRESETS``, spelled out so that building the parser (``ripjax
+# --help``) imports no JAX; tests/test_cli_imports.py checks that the two agree.
+DIST_PRESET_NAMES = ("thesis", "qube2-tolerances")
+
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``sweep`` subcommand to ``ripjax``'s subparsers."""
-    from ..distributions import DIST_PRESETS
-
     p = subparsers.add_parser("sweep", help="Monte Carlo robustness sweep over plant distributions")
     add_plant_args(p)
     p.add_argument("--controller", default=None, help="closed loop: lqr, lqg, l1-lqg, or SWINGUP+STABILIZER (energy+lqg)")
     p.add_argument("--config", default=None, metavar="FILE.toml", help="closed-loop settings (ripjax simulate --print-config)")
     d = p.add_mutually_exclusive_group()
     d.add_argument("--dist", default=None, metavar="FILE.toml", help="distribution file (docs/sweeps.md)")
-    d.add_argument("--dist-preset", default=None, metavar="NAME", help=f"distribution preset: {', '.join(DIST_PRESETS)}")
+    d.add_argument("--dist-preset", default=None, metavar="NAME", help=f"distribution preset: {', '.join(DIST_PRESET_NAMES)}")
     d.add_argument("--print-dist", default=None, metavar="NAME", help="print a distribution preset as TOML")
     p.add_argument("--n", type=int_at_least("--n", 1), default=1000, metavar="N", help="number of rollouts (default 1000)")
     p.add_argument("--chunk", type=int_at_least("--chunk", 1), default=16384, metavar="N",

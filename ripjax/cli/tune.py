@@ -49,25 +49,12 @@ def process_age() -> float:
         return time.time() - _T_IMPORT
 
 
-def cache_dir() -> Path:
-    """JAX's persistent compilation cache for ripjax: ``$RIPJAX_CACHE_DIR``, else
-    ``$XDG_CACHE_HOME/ripjax/jax``, else ``~/.cache/ripjax/jax``."""
-    if os.environ.get("RIPJAX_CACHE_DIR"):
-        return Path(os.environ["RIPJAX_CACHE_DIR"])
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return base / "ripjax" / "jax"
+def enable_compilation_cache(path: Path | None = None) -> Path | None:
+    """Turn on JAX's persistent compilation cache (:func:`ripjax.compile_cache.enable`:
+    keyed by version and backend, ``RIPJAX_CACHE_DIR`` to move it, ``=off`` to turn it off)."""
+    from ..compile_cache import enable
 
-
-def enable_compilation_cache(path: Path | None = None) -> Path:
-    """Turn on JAX's persistent compilation cache (every program, however quick to compile)."""
-    import jax
-
-    path = cache_dir() if path is None else Path(path)
-    path.mkdir(parents=True, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    return path
+    return enable(path)
 
 
 # options that define a run; --resume takes them from the run directory instead

@@ -1,0 +1,125 @@
+"""Command latency: what ``ripjax --help`` imports, the persistent compilation cache, and
+the latency benchmark's quick mode (its table holds the numbers of its json). No timings
+are asserted: speed lives in experiments/bench_latency.py."""
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+HEAVY = ("jax", "numpy", "scipy", "control", "matplotlib", "rerun", "pyarrow", "optax", "pandas", "numba")
+
+
+def _python(code: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    e = dict(os.environ, PYTHONPATH=str(ROOT), **(env or {}))
+    return subprocess.run([sys.executable, "-c", code], env=e, capture_output=True, text=True, timeout=120)
+
+
+def test_help_imports_no_heavy_module():
+    code = (
+        "import sys, contextlib, io\n"
+        "from ripjax.cli import main\n"
+        "with contextlib.redirect_stdout(io.StringIO()) as f:\n"
+        "    try:\n"
+        "        main(['--help'])\n"
+        "    except SystemExit as e:\n"
+        "        assert e.code in (0, None)\n"
+        "assert 'simulate' in f.getvalue()\n"
+        f"print(sorted(m for m in {HEAVY!r} if m in sys.modules))\n"
+    )
+    p = _python(code)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == "[]", f"ripjax --help imported {p.stdout.strip()}"
+
+
+def test_import_ripjax_is_lazy_and_turns_on_float64():
+    code = (
+        "import sys\n"
+        "import ripjax\n"
+        "assert 'jax' not in sys.modules, 'import ripjax imported jax'\n"
+        "import jax, jax.numpy as jnp\n"
+        "assert jax.config.jax_enable_x64 and jnp.zeros(1).dtype == jnp.float64\n"
+        "assert ripjax.rollout.__module__ == 'ripjax.engine' and ripjax.params.__name__ == 'ripjax.params'\n"
+        "print('ok')\n"
+    )
+    p = _python(code)
+    assert p.returncode == 0 and p.stdout.strip() == "ok", p.stderr
+    # jax imported first, ripjax second: float64 still on
+    p = _python("import jax\nimport ripjax\nassert jax.config.jax_enable_x64\nprint('ok')")
+    assert p.returncode == 0 and p.stdout.strip() == "ok", p.stderr
+
+
+def test_sweep_help_names_the_distribution_presets():
+    from ripjax.cli.sweep import DIST_PRESET_NAMES
+    from ripjax.distributions import DIST_PRESETS
+
+    assert tuple(DIST_PRESET_NAMES) == tuple(DIST_PRESETS)
+
+
+_CACHED_PROGRAM = (
+    "import jax, jax.numpy as jnp, json, sys\n"
+    "from ripjax.compile_cache import enable\n"
+    "hits = []\n"
+    "jax.monitoring.register_event_listener(lambda e, **k: hits.append(e) if e.endswith('cache_hits') else None)\n"
+    "folder = enable()\n"
+    "y = jax.jit(lambda x: jnp.sin(x) * 3.0 + x ** 2)(jnp.arange(7.0))\n"
+    "print(json.dumps({'folder': None if folder is None else str(folder), 'hits': len(hits),"
+    " 'y': float(y.sum())}))\n"
+)
+
+
+def test_compilation_cache_second_process_hits(tmp_path):
+    env = {"RIPJAX_CACHE_DIR": str(tmp_path / "c")}
+    first = _python(_CACHED_PROGRAM, env)
+    assert first.returncode == 0, first.stderr
+    r1 = json.loads(first.stdout)
+    folder = Path(r1["folder"])
+    assert folder.parent == tmp_path / "c"
+    assert re.fullmatch(r"jax-[\w.]+_jaxlib-[\w.]+_ripjax-[\w.]+_cpu", folder.name), folder.name
+    entries = [f for f in folder.rglob("*") if f.is_file()]
+    assert r1["hits"] == 0 and entries, "the first process wrote no cache entry"
+    second = _python(_CACHED_PROGRAM, env)
+    r2 = json.loads(second.stdout)
+    assert r2["hits"] >= 1 and r2["y"] == r1["y"]
+    # off: no folder, no hit, same result
+    off = json.loads(_python(_CACHED_PROGRAM, {"RIPJAX_CACHE_DIR": "off"}).stdout)
+    assert off["folder"] is None and off["hits"] == 0 and off["y"] == r1["y"]
+
+
+def test_compilation_cache_unwritable_folder_is_not_an_error(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    p = _python(_CACHED_PROGRAM, {"RIPJAX_CACHE_DIR": str(blocker / "sub")})
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["folder"] is None
+    assert "compilation cache off" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+def test_bench_latency_quick_table_matches_json(tmp_path):
+    p = subprocess.run([sys.executable, str(ROOT / "experiments" / "bench_latency.py"), "--quick", "--out", str(tmp_path)],
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = json.loads((tmp_path / "bench_latency.json").read_text())
+    md = (tmp_path / "bench_latency.md").read_text()
+    sys.path.insert(0, str(ROOT / "experiments"))
+    from bench_latency import PARTS
+
+    rows = [l for l in md.splitlines() if l.startswith("| ") and not l.startswith("| command")]
+    assert len(rows) == len(res["rows"]) == 2 * len(res["commands"])
+    for line, r in zip(rows, res["rows"]):
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert cells[:3] == [r["command"], r["tree"], r["state"]]
+        assert float(cells[3]) == pytest.approx(r["wall_s"], abs=0.006)
+        assert float(cells[4]) == pytest.approx(r["cpu_s"], abs=0.006)
+        for cell, k in zip(cells[6 : 6 + len(PARTS)], PARTS):
+            assert float(cell) == pytest.approx(r["parts_s"][k], abs=0.006)
+        assert int(cells[-2]) == r["n_backend_compiles"] and int(cells[-1]) == r["cache_hits"]
+        # the parts add up to the wall time (in-process parts + start/exit = wall)
+        assert sum(r["parts_s"].values()) == pytest.approx(r["wall_s"], rel=0.05, abs=0.05)
+    helps = [r for r in res["rows"] if r["command"] == "help"]
+    assert all(r["n_backend_compiles"] == 0 for r in helps)
