@@ -55,9 +55,15 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_BATCHES = (1, 30, 1000, 10_000, 100_000)
-QUICK_BATCHES = (30, 1000)
+QUICK_BATCHES = (30, 256)
 DURATION, DT = 5.0, 1e-3
+QUICK_DURATION = 0.2
 LEVEL = 1.0  # [V] the constant open-loop input
+LOOPS = ("open", "lqg")
+# agreement with ripjax's final states required before a baseline is timed:
+# |x - x_ripjax| <= TOL * (1 + |x_ripjax|), over the first N_CHECK rollouts, whole horizon
+TOL = {"float64": 1e-6, "float32": 1e-4}
+N_CHECK = 8  # rollouts checked (the whole horizon each)
 
 
 def parse_args(argv=None):
@@ -68,6 +74,10 @@ def parse_args(argv=None):
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results", help="output folder")
     ap.add_argument("--devices", type=int, default=None, help="XLA CPU devices (default: one per core)")
     ap.add_argument("--no-plot", action="store_true", help="skip the PNG")
+    ap.add_argument("--loops", nargs="+", choices=LOOPS, default=None, help="open loop and/or LQG (default both)")
+    ap.add_argument("--duration", type=float, default=None, help=f"horizon [s] (default {DURATION}; quick {QUICK_DURATION})")
+    ap.add_argument("--no-hlo", action="store_true", help="skip the optimized-HLO op counts (one more compile each)")
+    ap.add_argument("--no-numba", action="store_true", help="skip the numba baseline (its compile takes ~10-60 s)")
     ap.add_argument(
         "--wait-idle",
         type=float,
@@ -206,22 +216,50 @@ def hlo_step_counts(compiled_text: str) -> dict:
     }
 
 
-# ---- the measurements ---------------------------------------------------------------------
+# ---- the measurements
 
 
-def bench_ripjax(runner, b, dtype_name, timer, budget_s, label, idle_s=0.0):
-    """Time one (batch, dtype): first call (compile), then runs until ``budget_s`` is spent
-    (2 to 10 of them); the rate is from the fastest (least disturbed) run."""
+def make_loop(kind: str, duration: float):
+    """``(p, controller, gains, cfg, x0_fn, baseline_gains)`` of the open loop or LQG.
+
+    open: the constant input ``const:1`` (1 V) from a spread of pendulum angles; the
+    qube2 plant's 2 ms input delay spans two 1 ms plant steps, so the command is sampled
+    every 2 steps (``engine.delay_ctrl_every``). lqg: ``closed_loop.build("lqg")`` (Kalman
+    filter on the angles + LQR, sampled at 2 ms) from up to 0.27 rad off upright.
+    """
+    import numpy as np
+
+    import ripjax
+    from ripjax.closed_loop import build
+    from ripjax.engine import delay_ctrl_every
+
+    p = ripjax.preset("qube2")
+    if kind == "open":
+        ctrl, gains = ripjax.parse_input_spec(f"const:{LEVEL}", duration)
+        cfg = ripjax.RolloutConfig(duration=duration, dt=DT, ctrl_every=delay_ctrl_every(p, DT))
+        return p, ctrl, gains, cfg, _initial_states, None
+    loop = build("lqg", p, preset_name="qube2")
+    cfg = loop.rollout_config(duration, dt=DT)
+
+    def x0_fn(b, dtype, seed=0):
+        u = np.random.default_rng(seed).uniform(-1.0, 1.0, (b, 2))
+        x0 = np.zeros((b, 4))
+        x0[:, 2] = np.pi + 0.27 * u[:, 0]
+        x0[:, 3] = 0.5 * u[:, 1]
+        return x0.astype(dtype)
+
+    return p, loop.controller, loop.gains, cfg, x0_fn, {k: np.asarray(v) for k, v in loop.gains.items()}
+
+
+def bench_ripjax(runner, kind, b, dtype_name, timer, budget_s, label, duration, idle_s=0.0):
+    """Time one (loop, batch, dtype): first call (compile), then runs until ``budget_s`` is
+    spent (2 to 10 of them); the rate is from the fastest (least disturbed) run."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    import ripjax
-
-    p = ripjax.preset("qube2")
-    ctrl, gains = ripjax.parse_input_spec(f"const:{LEVEL}", DURATION)
-    cfg = ripjax.RolloutConfig(duration=DURATION, dt=DT)
-    x0 = jnp.asarray(_initial_states(b, np.dtype(dtype_name)))
+    p, ctrl, gains, cfg, x0_fn, _ = make_loop(kind, duration)
+    x0 = jnp.asarray(x0_fn(b, np.dtype(dtype_name)))
 
     def call():
         return jax.block_until_ready(runner(p, ctrl, gains, x0, cfg))
@@ -238,21 +276,20 @@ def bench_ripjax(runner, b, dtype_name, timer, budget_s, label, idle_s=0.0):
         res = call()
         runs.append(time.perf_counter() - t0)
         cpus.append(time.process_time() - c0)
-    reps = len(runs)
-    best = min(runs)
     steps = b * cfg.n_steps
     cores = min(len(jax.devices()), _cores()) if label == "sharded" else _cores()
     return {
         "engine": label,
+        "loop": kind,
         "batch": b,
         "dtype": dtype_name,
         "steps_per_rollout": cfg.n_steps,
         "compile_s": compile_s,
         "first_call_s": first,
-        "run_s_best": best,
+        "run_s_best": min(runs),
         "run_s_median": float(np.median(runs)),
-        "reps": reps,
-        "steps_per_s": steps / best,
+        "reps": len(runs),
+        "steps_per_s": steps / min(runs),
         "steps_per_s_median": steps / float(np.median(runs)),
         "cpu_s_best": min(cpus),
         "threads": cores,
@@ -263,34 +300,56 @@ def bench_ripjax(runner, b, dtype_name, timer, budget_s, label, idle_s=0.0):
     }
 
 
-def bench_numpy(b, budget_s, idle_s=0.0):
-    """numpy-rk4 over as many steps as fit in ~budget_s (at least 3), per-step rate."""
+def bench_baseline(engine, kind, b, dtype_name, budget_s, duration, x_ref, idle_s=0.0):
+    """A baseline (``numpy-cf`` or ``numba``) on (loop, batch, dtype): first its final states
+    over the whole horizon for the first 30 rollouts against ripjax's ``x_ref`` (refused
+    beyond :data:`TOL`), then timed over as many controller samples as fit in ~``budget_s``
+    (the whole horizon at most) and reported per plant step."""
     import numpy as np
 
-    import ripjax
-    from ripjax.reference import rk4_rollout_numpy
+    import _engine_baselines as eb
 
-    p = ripjax.preset("qube2")
-    x0 = _initial_states(b, np.float64)
+    p, _, _, cfg, x0_fn, g = make_loop(kind, duration)
+    dtype = np.dtype(dtype_name)
+    lp = eb.loop_for(p, cfg, "lqg" if kind == "lqg" else "const", LEVEL, g, dtype)
+    fn = eb.numpy_rollout if engine == "numpy-cf" else eb.numba_rollout
+    x0 = x0_fn(b, dtype)
     t0 = time.perf_counter()
-    rk4_rollout_numpy(p, x0, LEVEL, 3, DT)
-    per_step = (time.perf_counter() - t0) / 3
-    n = int(min(int(DURATION / DT), max(3, budget_s / per_step)))
+    x_chk = fn(lp, x0[:N_CHECK])  # also compiles numba
+    first = time.perf_counter() - t0
+    err = np.abs(np.asarray(x_chk, np.float64) - x_ref[: len(x_chk)]) / (1.0 + np.abs(x_ref[: len(x_chk)]))
+    max_err = float(np.max(err))
+    if not max_err <= TOL[dtype_name]:
+        raise RuntimeError(f"{engine} {kind} {dtype_name}: final states differ from ripjax's by {max_err:.2e} "
+                           f"(relative), more than {TOL[dtype_name]:g}: not the same model; not timed")  # fmt: skip
+    t0 = time.perf_counter()
+    fn(lp, x0, 2)
+    per_tick = max((time.perf_counter() - t0) / 2, 1e-9)
+    n_ticks = int(min(cfg.n_ticks, max(2, budget_s / per_tick)))
     busy = wait_idle(idle_s)
-    t0, c0 = time.perf_counter(), time.process_time()
-    rk4_rollout_numpy(p, x0, LEVEL, n, DT)
-    t, c = time.perf_counter() - t0, time.process_time() - c0
+    runs, cpus = [], []
+    while len(runs) < 1 or (sum(runs) < budget_s and len(runs) < 3):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn(lp, x0, n_ticks)
+        runs.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    threads = eb.numba.get_num_threads() if engine == "numba" else 1
+    steps = b * n_ticks * cfg.ctrl_every
     return {
-        "engine": "numpy-rk4",
+        "engine": engine,
+        "loop": kind,
         "batch": b,
-        "dtype": "float64",
-        "steps_timed": n,
-        "run_s": t,
-        "steps_per_s": b * n / t,
-        "cpu_s_best": c,
-        "threads": 1,
-        "steps_per_s_cpu": b * n / c,
+        "dtype": dtype_name,
+        "steps_timed": n_ticks * cfg.ctrl_every,
+        "first_call_s": first,
+        "run_s_best": min(runs),
+        "reps": len(runs),
+        "steps_per_s": steps / min(runs),
+        "cpu_s_best": min(cpus),
+        "threads": threads,
+        "steps_per_s_cpu": steps / (min(cpus) / threads),
         "cpu_busy_before": busy,
+        "max_rel_err_vs_ripjax": max_err,
     }
 
 
@@ -311,11 +370,12 @@ def bench_solve_ivp(n_rollouts, horizon, idle_s=0.0):
     steps = n_rollouts * round(horizon / DT)
     return {
         "engine": "solve_ivp",
+        "loop": "open",
         "batch": n_rollouts,
         "dtype": "float64",
         "horizon_s": horizon,
         "method": "DOP853 rtol=1e-11 atol=1e-12",
-        "run_s": t,
+        "run_s_best": t,
         "steps_per_s": steps / t,
         "cpu_s_best": c,
         "threads": 1,
@@ -324,16 +384,23 @@ def bench_solve_ivp(n_rollouts, horizon, idle_s=0.0):
     }
 
 
-def consistency(x_final_ripjax64, n=30):
-    """Max |x_final(ripjax f64) - x_final(numpy-rk4)| over the first n samples, full horizon."""
-    import numpy as np
-
-    import ripjax
-    from ripjax.reference import rk4_rollout_numpy
-
-    x0 = _initial_states(n, np.float64)
-    ref = rk4_rollout_numpy(ripjax.preset("qube2"), x0, LEVEL, int(round(DURATION / DT)), DT)
-    return float(np.max(np.abs(ref - x_final_ripjax64[:n])))
+def ratios_to_fastest(rows):
+    """ripjax (sharded) over the fastest baseline of the same (loop, dtype, batch), wall and cpu."""
+    out = []
+    for r in rows:
+        if r["engine"] != "sharded":
+            continue
+        base = [b for b in rows if b["engine"] in ("numpy-cf", "numba") and
+                (b["loop"], b["dtype"], b["batch"]) == (r["loop"], r["dtype"], r["batch"])]  # fmt: skip
+        if not base:
+            continue
+        fast = max(base, key=lambda b: b["steps_per_s"])
+        fast_c = max(base, key=lambda b: b["steps_per_s_cpu"])
+        out.append({"loop": r["loop"], "dtype": r["dtype"], "batch": r["batch"], "fastest": fast["engine"],
+                    "ripjax_over_fastest_wall": r["steps_per_s"] / fast["steps_per_s"],
+                    "fastest_cpu": fast_c["engine"],
+                    "ripjax_over_fastest_cpu": r["steps_per_s_cpu"] / fast_c["steps_per_s_cpu"]})  # fmt: skip
+    return out
 
 
 def plot(results, path):
@@ -342,42 +409,28 @@ def plot(results, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.5, 4.8))
-    style = {
-        ("sharded", "float32"): dict(marker="o", color="C0", label="ripjax sharded, float32"),
-        ("sharded", "float64"): dict(marker="s", color="C1", label="ripjax sharded, float64"),
-        ("rollout_batch", "float32"): dict(
-            marker="o", color="C0", mfc="none", ls="none", label="rollout_batch (1 device), float32"
-        ),
-        ("rollout_batch", "float64"): dict(
-            marker="s", color="C1", mfc="none", ls="none", label="rollout_batch (1 device), float64"
-        ),
-        ("numpy-rk4", "float64"): dict(marker="^", color="C2", label="NumPy vectorized RK4, float64"),
-    }
-    for (eng, dt), st in style.items():
-        rows = [r for r in results["rows"] if r["engine"] == eng and r["dtype"] == dt]
-        rows.sort(key=lambda r: r["batch"])
-        if rows:
-            ax.plot([r["batch"] for r in rows], [r["steps_per_s"] / 1e6 for r in rows], **st)
-    for r in results["rows"]:
-        if r["engine"] == "solve_ivp":
-            label = "solve_ivp loop (DOP853), equiv. 1 ms steps"
-            ax.axhline(r["steps_per_s"] / 1e6, color="C3", ls="--", label=label)
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("batch size (rollouts)")
-    ax.set_ylabel("rollout-steps / s  [millions]")
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6), sharey=True)
+    style = {"sharded": ("o", "-"), "numba": ("^", "--"), "numpy-cf": ("v", ":")}
+    colors = {"float32": "C0", "float64": "C1"}
+    for ax, loop in zip(axes, LOOPS):
+        for eng, (mk, ls) in style.items():
+            for dt, col in colors.items():
+                rows = sorted([r for r in results["rows"] if (r["engine"], r["dtype"], r["loop"]) == (eng, dt, loop)],
+                              key=lambda r: r["batch"])  # fmt: skip
+                if rows:
+                    ax.plot([r["batch"] for r in rows], [r["steps_per_s"] / 1e6 for r in rows], marker=mk, ls=ls,
+                            color=col, label=f"{'ripjax' if eng == 'sharded' else eng}, {dt}")  # fmt: skip
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("batch size (rollouts)")
+        ax.set_title("open loop, 1 V" if loop == "open" else "LQG closed loop", fontsize=10)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+    axes[0].set_ylabel("rollout-steps / s  [millions]")
     m = results["machine"]
-    title = f"5 s rollouts at dt = 1 ms, RK4, metrics on; {m['cores']} cores, {m['devices']} XLA devices"
-    ax.set_title(title, fontsize=10)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
-    fig.text(
-        0.01, 0.005,
-        f"{m['cpu']}; jax {m['jax']}; load avg before/after {m['load_avg_before']} / {m['load_avg_after']}",
-        fontsize=6, color="0.4",
-    )
-    fig.tight_layout(rect=(0, 0.02, 1, 1))
+    fig.text(0.01, 0.005, f"{m['cpu']}, {m['cores']} cores; jax {m['jax']}; load avg before/after "
+             f"{m['load_avg_before']} / {m['load_avg_after']}", fontsize=6, color="0.4")  # fmt: skip
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
     fig.savefig(path, dpi=130)
     plt.close(fig)
 
@@ -388,106 +441,87 @@ def main(argv=None):
     from ripjax.parallel import set_host_device_count
 
     n_dev = set_host_device_count(args.devices)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
 
     import jax
     import numpy as np
 
+    import _engine_baselines as eb
     import ripjax
     from ripjax.parallel import sharded_rollout_batch, usable_cores
 
     batches = tuple(args.batches or (QUICK_BATCHES if args.quick else DEFAULT_BATCHES))
     dtypes = tuple(args.dtypes or ("float32", "float64"))
-    budget = 0.5 if args.quick else 3.0  # seconds of timed runs per measurement
+    loops = tuple(args.loops or LOOPS)
+    duration = args.duration or (QUICK_DURATION if args.quick else DURATION)
+    use_numba = eb.HAVE_NUMBA and not args.no_numba
+    budget = 0.3 if args.quick else 3.0  # seconds of timed runs per measurement
+    base_budget = 0.2 if args.quick else 1.5
     load0 = _loadavg()
     timer = CompileTimer()
     t_start = time.perf_counter()
 
-    print(f"devices: {jax.devices()} (requested {n_dev}); usable cores: {usable_cores()}; load avg: {load0}")
+    print(f"devices: {jax.devices()} (requested {n_dev}); usable cores: {usable_cores()}; load avg: {load0}; "
+          f"numba: {'yes, %d threads' % eb.numba.get_num_threads() if use_numba else 'no'}")  # fmt: skip
     rows = []
-    for dt in dtypes:
-        for b in batches:
-            r = bench_ripjax(sharded_rollout_batch, b, dt, timer, budget, "sharded", args.wait_idle)
-            rows.append(r)
-            print(
-                f"  sharded       {dt} B={b:>6}: {r['steps_per_s'] / 1e6:8.2f} M steps/s  "
-                f"(compile {r['compile_s']:.2f} s, run {r['run_s_best']:.3f} s x{r['reps']})"
-            )
-        if 10_000 in batches and not args.quick:
-            r = bench_ripjax(ripjax.rollout_batch, 10_000, dt, timer, budget, "rollout_batch", args.wait_idle)
-            rows.append(r)
-            print(
-                f"  rollout_batch {dt} B= 10000: {r['steps_per_s'] / 1e6:8.2f} M steps/s  "
-                f"(compile {r['compile_s']:.2f} s, unsharded: one XLA device)"
-            )
 
-    np_budget = 0.3 if args.quick else 1.0
-    for b in batches:
-        r = bench_numpy(b, np_budget, args.wait_idle)
-        rows.append(r)
-        rate = r["steps_per_s"] / 1e6
-        print(f"  numpy-rk4     float64 B={b:>6}: {rate:8.3f} M steps/s  ({r['steps_timed']} steps timed)")
-    r = bench_solve_ivp(2 if args.quick else 10, 0.2 if args.quick else 1.0, args.wait_idle)
+    def show(r):
+        extra = f"compile {r['compile_s']:.2f} s" if "compile_s" in r else f"{r['steps_timed']} steps timed"
+        print(f"  {r['engine']:<13} {r['loop']:<4} {r['dtype']} B={r['batch']:>6}: {r['steps_per_s'] / 1e6:9.3f} M "
+              f"steps/s wall, {r['steps_per_s_cpu'] / 1e6:9.3f} cpu ({extra})", flush=True)  # fmt: skip
+
+    for loop in loops:
+        for dt in dtypes:
+            for b in batches:
+                r = bench_ripjax(sharded_rollout_batch, loop, b, dt, timer, budget, "sharded", duration, args.wait_idle)
+                rows.append(r)
+                show(r)
+                for eng in ("numpy-cf",) + (("numba",) if use_numba else ()):
+                    rb = bench_baseline(eng, loop, b, dt, base_budget, duration, r["x_final"], args.wait_idle)
+                    rows.append(rb)
+                    show(rb)
+            if 10_000 in batches and not args.quick and loop == "open":
+                r = bench_ripjax(ripjax.rollout_batch, loop, 10_000, dt, timer, budget, "rollout_batch", duration,
+                                 args.wait_idle)  # fmt: skip
+                rows.append(r)
+                show(r)
+    r = bench_solve_ivp(2 if args.quick else 10, 0.05 if args.quick else 1.0, args.wait_idle)
     rows.append(r)
-    print(f"  solve_ivp     float64 x{r['batch']}: {r['steps_per_s'] / 1e6:8.4f} M equiv. steps/s")
+    print(f"  solve_ivp     open float64 x{r['batch']}: {r['steps_per_s'] / 1e6:8.4f} M equiv. steps/s")
 
-    # HLO of the sharded step at the largest batch <= 10 000 (diagnostic).
     hlo = {}
     b_h = max([b for b in batches if b <= 10_000] or [min(batches)])
-    for dt in dtypes:
-        try:
-            hlo[dt] = _hlo_counts(b_h, dt)
-        except Exception as e:  # internal API: never fail the benchmark over it
-            hlo[dt] = {"error": repr(e)}
+    for loop in loops if not args.no_hlo else ():
+        for dt in dtypes:
+            try:
+                hlo[f"{loop}/{dt}"] = _hlo_counts(loop, b_h, dt, duration)
+            except Exception as e:  # internal API: never fail the benchmark over it
+                hlo[f"{loop}/{dt}"] = {"error": repr(e)}
 
-    check = None
-    r64 = [r for r in rows if r["engine"] == "sharded" and r["dtype"] == "float64" and r["batch"] >= 30]
-    if r64:
-        check = consistency(r64[0]["x_final"])
-
-    # ---- report ----------------------------------------------------------------------------
-    npy = {r["batch"]: r for r in rows if r["engine"] == "numpy-rk4"}
+    ratios = ratios_to_fastest(rows)
     print()
-    print("Rollout-steps per second (5 s horizon, dt = 1 ms, RK4, open-loop 1 V, metrics on).")
-    print("ripjax: best of the timed runs after the first call; compile = trace + lower + XLA")
-    print("compile of the first call. Baselines (float64): numpy-rk4 timed over a shorter")
-    print("horizon, solve_ivp over a few 1 s rollouts; both reported per (equivalent 1 ms) step.")
-    print("'wall' is the measured rate. 'cpu' = steps / (process CPU time / threads used), the")
-    print("rate on an otherwise idle machine (a diagnostic where the cores are shared; equal")
-    print("to 'wall' when they are not); threads = cores for ripjax, 1 for the baselines.")
-    print("busy%: CPU use by other processes just before the timed runs (with --wait-idle).")
-    hdr = (
-        f"{'engine':<14} {'dtype':<8} {'batch':>7} {'wall M/s':>9} {'cpu M/s':>9} {'compile s':>9} "
-        f"{'run s':>8} {'reps':>4} {'x numpy':>8} {'(cpu)':>6} {'busy%':>5}"
-    )
+    print(f"Rollout-steps per second ({duration:g} s horizon, dt = 1 ms, RK4, metrics on for ripjax).")
+    print("ripjax: best of the timed runs after the first call; compile = trace + lower + XLA compile.")
+    print("Baselines (the same model and timing, final state only): numpy-cf = NumPy closed form")
+    print("(Cramer's rule, vectorized over the batch, 1 thread); numba = blocks of 64 lanes, polynomial")
+    print("sin/cos, all threads. Each was checked against ripjax's final states before it was timed.")
+    print("'cpu' = steps / (process CPU time / threads): the rate on an idle machine.")
+    hdr = (f"{'engine':<13} {'loop':<4} {'dtype':<8} {'batch':>7} {'wall M/s':>10} {'cpu M/s':>10} {'compile s':>9} "
+           f"{'run s':>8} {'reps':>4} {'busy%':>5}")  # fmt: skip
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
-        ref = npy.get(r["batch"]) if r["engine"] != "numpy-rk4" else None
-        rat = "%.0fx" % (r["steps_per_s"] / ref["steps_per_s"]) if ref else "-"
-        rat_c = "%.0fx" % (r["steps_per_s_cpu"] / ref["steps_per_s_cpu"]) if ref else "-"
         comp = "%.2f" % r["compile_s"] if "compile_s" in r else "-"
-        run_s = r.get("run_s_best", r.get("run_s"))
         busy = "-" if r.get("cpu_busy_before") is None else "%.0f" % (100 * r["cpu_busy_before"])
-        print(
-            f"{r['engine']:<14} {r['dtype']:<8} {r['batch']:>7} {r['steps_per_s'] / 1e6:>9.3f} "
-            f"{r['steps_per_s_cpu'] / 1e6:>9.3f} {comp:>9} {run_s:>8.3f} {r.get('reps', 1):>4} "
-            f"{rat:>8} {rat_c:>6} {busy:>5}"
-        )
-    ratios = {}
-    if 10_000 in npy:
-        for dt in dtypes:
-            rr = [r for r in rows if r["engine"] == "sharded" and r["dtype"] == dt and r["batch"] == 10_000]
-            if rr:
-                ratios[dt] = {
-                    "wall": rr[0]["steps_per_s"] / npy[10_000]["steps_per_s"],
-                    "cpu": rr[0]["steps_per_s_cpu"] / npy[10_000]["steps_per_s_cpu"],
-                }
-                w, c = ratios[dt]["wall"], ratios[dt]["cpu"]
-                print(f"ratio vs numpy-rk4 at batch 10 000, {dt}: {w:.1f}x wall, {c:.1f}x cpu")
-    for dt, h in hlo.items():
-        print(f"optimized HLO of the step ({dt}, batch {b_h}): {h}")
-    if check is not None:
-        print(f"consistency: max |x_final ripjax f64 - numpy-rk4| over 30 samples, 5 s: {check:.2e}")
+        print(f"{r['engine']:<13} {r['loop']:<4} {r['dtype']:<8} {r['batch']:>7} {r['steps_per_s'] / 1e6:>10.3f} "
+              f"{r['steps_per_s_cpu'] / 1e6:>10.3f} {comp:>9} {r['run_s_best']:>8.3f} {r.get('reps', 1):>4} {busy:>5}")  # fmt: skip
+    print()
+    print("ripjax (sharded) / the fastest baseline of the same loop, dtype and batch:")
+    for q in ratios:
+        print(f"  {q['loop']:<4} {q['dtype']} B={q['batch']:>6}: {q['ripjax_over_fastest_wall']:6.2f}x wall "
+              f"(vs {q['fastest']}), {q['ripjax_over_fastest_cpu']:6.2f}x cpu (vs {q['fastest_cpu']})")  # fmt: skip
+    for k, h in hlo.items():
+        print(f"optimized HLO of the step ({k}, batch {b_h}): {h}")
     load1 = _loadavg()
     total = time.perf_counter() - t_start
     print(f"load average before/after: {load0} / {load1}; total benchmark time {total:.0f} s")
@@ -498,21 +532,18 @@ def main(argv=None):
 
     out = {
         "description": "rollout-steps per second; see experiments/bench_engine.py docstring",
-        "config": {
-            "duration_s": DURATION,
-            "dt_s": DT,
-            "input": f"const:{LEVEL}",
-            "preset": "qube2",
-            "metrics": True,
-        },
+        "config": {"duration_s": duration, "dt_s": DT, "open_loop_input": f"const:{LEVEL}", "preset": "qube2",
+                   "loops": list(loops), "metrics": True, "tolerance_vs_ripjax": TOL},  # fmt: skip
         "machine": {
             "cpu": _cpu_model(),
             "cores": usable_cores(),
             "devices": len(jax.devices()),
+            "backend": jax.default_backend(),
             "platform": platform.platform(),
             "python": platform.python_version(),
             "jax": jax.__version__,
             "numpy": np.__version__,
+            "numba": eb.numba.__version__ if eb.HAVE_NUMBA else None,
             "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""),
             "load_avg_before": load0,
             "load_avg_after": load1,
@@ -521,9 +552,9 @@ def main(argv=None):
         "quick": args.quick,
         "wait_idle_s": args.wait_idle,
         "rows": [{k: v for k, v in r.items() if k != "x_final"} for r in rows],
-        "ratio_vs_numpy_at_10000": ratios,
-        "hlo_step": {"batch": b_h, **hlo},
-        "consistency_max_abs_vs_numpy": check,
+        "ripjax_over_fastest_baseline": ratios,
+        "hlo_step": {"batch": b_h, "note": "per scan iteration = one controller sample = ctrl_every (2) plant steps",
+                     **hlo},
     }
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "bench_engine.json").write_text(json.dumps(out, indent=2))
@@ -534,20 +565,16 @@ def main(argv=None):
     return 0
 
 
-def _hlo_counts(b, dtype_name):
+def _hlo_counts(loop, b, dtype_name, duration):
     """Compile the sharded step as the benchmark runs it and count its per-step ops."""
     import jax.numpy as jnp
     import numpy as np
 
-    import ripjax
     from ripjax import parallel
 
-    p = ripjax.preset("qube2")
-    ctrl, gains = ripjax.parse_input_spec(f"const:{LEVEL}", DURATION)
-    cfg = ripjax.RolloutConfig(duration=DURATION, dt=DT)
-    x0 = jnp.asarray(_initial_states(b, np.dtype(dtype_name)))
-    text = parallel.compiled_text(p, ctrl, gains, x0, cfg)
-    return hlo_step_counts(text)
+    p, ctrl, gains, cfg, x0_fn, _ = make_loop(loop, duration)
+    x0 = jnp.asarray(x0_fn(b, np.dtype(dtype_name)))
+    return hlo_step_counts(parallel.compiled_text(p, ctrl, gains, x0, cfg))
 
 
 if __name__ == "__main__":
