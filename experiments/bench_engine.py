@@ -1,41 +1,45 @@
-"""Benchmark the rollout engine: rollout-steps per second, against NumPy and SciPy baselines.
+"""Benchmark the rollout engine: rollout-steps per second, against NumPy and numba baselines.
 
 What is timed
 -------------
 *ripjax*: :func:`ripjax.parallel.sharded_rollout_batch` (``rollout_batch``'s computation,
 the batch split over one XLA CPU device per core): a 5 s horizon at ``dt = 1 ms``
-(5000 RK4 steps per rollout), the open-loop constant input ``const:1`` (1 V), the
-per-rollout metrics accumulated in the scan carry (divergence check included), for each
-batch size and dtype. ``rollout-steps/s = batch * 5000 / run time``. The first call's
-tracing + lowering + XLA compilation is reported apart ("compile", summed from JAX's
-compile-time events); the run time is the best of a few further calls (the machine may
-be shared: the best is the least disturbed). At batch 10 000 the unsharded
-``rollout_batch`` (one XLA device, XLA's own intra-op threading) is timed as well.
+(5000 RK4 steps per rollout), per-rollout metrics accumulated in the scan carry
+(divergence check included), for each batch size, dtype and loop:
 
-Baselines, measured in the same run, on the same model (float64 only):
+* ``open``: the constant input ``const:1`` (1 V) from a spread of pendulum angles,
+  sampled every 2 plant steps (the qube2 plant's 2 ms input delay);
+* ``lqg``: the LQG closed loop of ``closed_loop.build("lqg")`` (Kalman filter on the
+  angles + LQR, 2 ms sample) from up to 0.27 rad off upright.
 
-* ``numpy-rk4``: :func:`ripjax.reference.rk4_rollout_numpy`, the same RK4 vectorized over
-  the batch with NumPy (2x2 ``linalg.solve`` per stage, ``np.sin``/``np.cos``), final
-  state only (no metrics: that is in its favour). Run over a shorter horizon (as many
-  steps as fit in ~1 s) and reported per step;
-* ``solve_ivp``: :func:`ripjax.reference.solve_ivp_rollout` (SciPy DOP853, rtol 1e-11,
-  atol 1e-12: the accuracy reference of the tests) in a Python loop over a few rollouts of
-  a 1 s horizon, reported as *equivalent 1 ms steps* per second (adaptive steps differ).
+``rollout-steps/s = batch * n_steps / run time``. The first call's tracing + lowering + XLA
+compilation is reported apart ("compile", from JAX's compile-time events); the run time
+is the best of a few further calls (the best is the least disturbed on a shared
+machine). At batch 10 000 the unsharded ``rollout_batch`` (one XLA device) is timed too.
 
-A consistency check compares ripjax's float64 final states with ``numpy-rk4``'s over the
-full horizon for the first 30 samples of the batch (same RK4, same step: round-off only).
+Baselines, in the same run, on the same model and timing (``_engine_baselines.py``),
+final state only (no metrics: in their favour):
 
-Shared machines. Each rate is reported twice: ``wall`` (measured: what the table is about)
-and ``cpu`` = steps / (the process's CPU time / threads used), i.e. the rate the run would
-have on an otherwise idle machine. On an idle machine the two agree; when other processes
-share the cores (the load average is recorded before and after, and a warning printed),
-``wall`` drops and ``cpu`` stays roughly put, so it tells contention from regressions.
-Threads used: one per core for ripjax (sharded or not), one for the baselines.
+* ``numpy-cf``: NumPy vectorized over the batch, accelerations in closed form (Cramer's
+  rule on the 2x2 mass matrix), one thread;
+* ``numba`` (if installed: ``pip install ".[bench]"``; ``--no-numba`` to skip): blocks of
+  64 lanes, polynomial sin/cos, rational tanh, ``prange`` over the blocks on all cores;
+* ``solve_ivp``: SciPy DOP853 (rtol 1e-11) in a Python loop, equivalent 1 ms steps.
+
+Before a baseline is timed its final states over the whole horizon are compared with
+ripjax's for the first ``N_CHECK`` rollouts (relative ``TOL``); a mismatch stops the run.
+Baselines are timed over as many controller samples as fit in their budget and reported
+per plant step. The ratio of ripjax to the fastest baseline of the same (loop, dtype,
+batch) is printed and saved, wall and CPU.
+
+Shared machines. Each rate is reported twice: ``wall`` (measured) and ``cpu`` = steps /
+(the process's CPU time / threads used), the rate on an otherwise idle machine. The load
+average is recorded before and after, and a warning printed when it is high.
 
 Usage::
 
-    python experiments/bench_engine.py            # full run (~2-3 minutes on 2 cores)
-    python experiments/bench_engine.py --quick    # smoke run (seconds)
+    python experiments/bench_engine.py            # full run (~10 minutes on 2 idle cores)
+    python experiments/bench_engine.py --quick    # smoke run: batches 30 and 256, 0.2 s horizon
     python experiments/bench_engine.py --batches 1000 10000 --dtypes float32
 
 Results: a table on stdout, ``<out>/bench_engine.json`` and ``<out>/bench_engine.png``
@@ -62,7 +66,7 @@ LEVEL = 1.0  # [V] the constant open-loop input
 LOOPS = ("open", "lqg")
 # agreement with ripjax's final states required before a baseline is timed:
 # |x - x_ripjax| <= TOL * (1 + |x_ripjax|), over the first N_CHECK rollouts, whole horizon
-TOL = {"float64": 1e-6, "float32": 1e-4}
+TOL = {"float64": 1e-5, "float32": 1e-4}  # float64: numba's tanh is float32-accurate (1e-7 relative)
 N_CHECK = 8  # rollouts checked (the whole horizon each)
 
 
