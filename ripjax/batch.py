@@ -1,7 +1,8 @@
 """Batches of rollouts: :func:`rollout_batch` ``vmap``s :func:`ripjax.engine.simulate` over
 any leading batch axis of ``params``, ``x0``, ``gains`` or ``sensor`` (other leaves are
 shared), jitted once at the top; and the batching rules it shares with :mod:`ripjax.parallel`
-(:func:`resolve_batch`, :func:`pad_batch` to whole SIMD vectors, :func:`batch_keys`).
+(:func:`prepare_batch`: the checks, the batch axes and the per-rollout keys; :func:`pad_batch`
+to whole SIMD vectors; :func:`cast_floats`).
 """
 
 from __future__ import annotations
@@ -15,10 +16,11 @@ import numpy as np
 
 from .controllers.base import Controller
 from .engine import RolloutConfig, RolloutResult, check_delay, default_key, simulate
+from .engine import _cast_floating as cast_floats  # the one copy: floating leaves to a dtype, others kept
 from .params import PlantParams
 from .sensors import Sensor
 
-__all__ = ["ALIGN", "AxesKey", "batch_keys", "pad_batch", "resolve_batch", "rollout_batch"]
+__all__ = ["ALIGN", "AxesKey", "batch_keys", "cast_floats", "pad_batch", "prepare_batch", "resolve_batch", "rollout_batch"]
 
 
 # Batches are padded to a multiple of this. XLA's CPU loop emitter vectorizes a kernel only
@@ -48,8 +50,8 @@ def _pad(tree, axes_tree, b: int, bp: int):
 
 def pad_batch(axes, b: int, bp: int, params, gains, x0, keys, sensor):
     """``(params, gains, x0, keys, sensor)`` with their batched leaves (``axes``, as
-    :func:`resolve_batch` returns them) padded from ``b`` to ``bp`` rollouts."""
-    p_ax, g_ax, x_ax, s_ax = axes
+    :func:`prepare_batch` returns them) padded from ``b`` to ``bp`` rollouts."""
+    p_ax, g_ax, x_ax, _, s_ax = axes
     params, gains = _pad(params, p_ax, b, bp), _pad(gains, g_ax, b, bp)
     x0, keys = _pad(x0, x_ax, b, bp), _pad(keys, 0, b, bp)
     return params, gains, x0, keys, (None if sensor is None else _pad(sensor, s_ax, b, bp))
@@ -73,12 +75,10 @@ def _batch_axes(tree, base_ndim: Callable[[Any], int]):
 
 @functools.partial(jax.jit, static_argnames=("cfg", "controller", "disturbance", "axes"))
 def _rollout_batch_jit(cfg, controller, params, gains, x0, keys, sensor, disturbance, axes):
-    p_ax, g_ax, x_ax, s_ax = axes
-
     def one(p, g, x, k, s):
         return simulate(cfg, controller, p, g, x, k, s, disturbance)
 
-    return jax.vmap(one, in_axes=(p_ax, g_ax, x_ax, 0, s_ax))(params, gains, x0, keys, sensor)
+    return jax.vmap(one, in_axes=tuple(axes))(params, gains, x0, keys, sensor)
 
 
 def rollout_batch(
@@ -107,17 +107,15 @@ def rollout_batch(
     dropped from the results), so that any batch size compiles to vector code.
     Floating gains and sensor leaves run in the dtype of ``x0``, as in :func:`~ripjax.engine.rollout`.
     """
-    x0 = jnp.asarray(x0)
-    check_delay(params, cfg)
-    axes, b = resolve_batch(params, gains, x0, sensor, gains_base, "rollout_batch")
+    axes, b, args = prepare_batch(params, gains, x0, sensor, gains_base, key, cfg, "rollout_batch")
     bp = -(-b // ALIGN) * ALIGN  # padded with copies of the last rollout, dropped below
-    params, gains, x0, keys, sensor = pad_batch(axes, b, bp, params, gains, x0, batch_keys(key, b), sensor)
+    params, gains, x0, keys, sensor = pad_batch(axes, b, bp, *args)
     res = _rollout_batch_jit(cfg, controller, params, gains, x0, keys, sensor, disturbance, AxesKey(axes))
     return res if bp == b else jax.tree_util.tree_map(lambda v: v[:b], res)
 
 
 def resolve_batch(params, gains, x0, sensor, gains_base, who: str):
-    """The batching rule shared by every batched runner (this module, ``ripjax.parallel``).
+    """The batching rule shared by every batched runner (through :func:`prepare_batch`).
 
     Returns ``((p_ax, g_ax, x_ax, s_ax), B)``: ``in_axes`` (0 or None per leaf) of
     ``params``, ``gains``, ``x0`` and ``sensor``, and the batch size. See
@@ -138,6 +136,17 @@ def resolve_batch(params, gains, x0, sensor, gains_base, who: str):
         raise ValueError(f"{who}: no argument has a batch axis (use rollout for one plant)")
     (b,) = sizes
     return (p_ax, g_ax, x_ax, s_ax), b
+
+
+def prepare_batch(params, gains, x0, sensor, gains_base, key, cfg: RolloutConfig, who: str):
+    """The checks and batch layout every batched runner starts with: ``(axes, B, (params,
+    gains, x0, keys, sensor))`` with ``axes`` of :func:`resolve_batch` (the keys: batched),
+    ``x0`` as an array, per-rollout keys :func:`batch_keys`; refuses a plant delay longer
+    than the controller sample (:func:`ripjax.engine.check_delay`)."""
+    x0 = jnp.asarray(x0)
+    check_delay(params, cfg)
+    (p_ax, g_ax, x_ax, s_ax), b = resolve_batch(params, gains, x0, sensor, gains_base, who)
+    return (p_ax, g_ax, x_ax, 0, s_ax), b, (params, gains, x0, batch_keys(key, b), sensor)
 
 
 def batch_keys(key, b: int):

@@ -14,13 +14,16 @@ How:
    (``N`` = the number of usable cores by default). XLA reads the flag once, when JAX
    creates its CPU backend, so call it **before importing jax**, or at least before the
    first JAX computation (importing :mod:`ripjax` alone does not create the backend);
-2. :func:`sharded_rollout_batch` takes the arguments of :func:`ripjax.rollout_batch`, pads
-   the batch (repeating the last sample) to a multiple of the device count, in fact to a
-   multiple of 16 samples per device (``ripjax.batch.ALIGN``: XLA vectorizes only kernels whose size
-   it can split into whole vectors), runs ``vmap`` of the same one-rollout simulation
-   under :func:`jax.shard_map` on a 1-D mesh over the batch axis, and strips the padding.
-   Large per-device batches run as a sequence of chunks (``chunk_size``) so that a step's
-   arrays stay in the core's L2 cache.
+2. :class:`DeviceMap` (and :func:`device_map`), the one device runner (the sweeps, the
+   tuners' fitness and gradient, :func:`sharded_rollout_batch`): a per-sample function
+   over a batch, padded (repeating the last sample) to whole SIMD vectors per device
+   (``lanes``, default 16 = ``ripjax.batch.ALIGN``: XLA vectorizes only kernels whose size
+   it can split into whole vectors), device ``d`` taking one contiguous slice in blocks
+   of at most ``block`` samples (so that a step's arrays stay in the core's L2 cache), every
+   device the same single-device program: a sample's result is bitwise the same on any
+   device count;
+3. :func:`sharded_rollout_batch` takes the arguments of :func:`ripjax.rollout_batch` and
+   runs them through it.
 
 Each sample gets the same PRNG key (``fold_in(key, b)``) as in
 :func:`~ripjax.rollout_batch`, so per-sample results are the same up to float round-off
@@ -34,25 +37,26 @@ on other backends and has no effect where the CPU lacks the wider registers.
 
 from __future__ import annotations
 
-import functools
 import os
 import re
 import sys
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, PartitionSpec
+from jax.sharding import Mesh, SingleDeviceSharding
 
 from .controllers.base import Controller
 from .params import PlantParams
-from .batch import ALIGN, AxesKey, batch_keys, pad_batch, resolve_batch
+from .batch import ALIGN, AxesKey, prepare_batch
 from .engine import RolloutConfig, RolloutResult, simulate
 from .sensors import Sensor
 
-__all__ = ["set_host_device_count", "usable_cores", "sharded_rollout_batch", "device_mesh", "compiled_text"]
+__all__ = ["set_host_device_count", "usable_cores", "sharded_rollout_batch", "device_mesh", "compiled_text", "DeviceMap",
+           "device_map", "layout", "plan"]
 
 _FLAG = "--xla_force_host_platform_device_count"
 _AXIS = "batch"
@@ -109,7 +113,11 @@ def set_host_device_count(n: int | None = None) -> int | None:
     return n
 
 
-# ---- the sharded runner ------------------------------------------------------------------
+# ---- the device runner -------------------------------------------------------------------
+
+BLOCK = 4096  # most samples a device simulates at once (a block's working set stays in the core's L2)
+_COMPILED: dict = {}
+_POOL: list = []
 
 
 def device_mesh(devices=None) -> Mesh:
@@ -118,59 +126,159 @@ def device_mesh(devices=None) -> Mesh:
     return Mesh(np.array(devices), (_AXIS,))
 
 
-def _specs(axes_tree):
-    """shard_map in_specs for one argument: batched leaves split over the mesh, others replicated."""
-    return jax.tree_util.tree_map(
-        lambda a: PartitionSpec(_AXIS) if a == 0 else PartitionSpec(),
-        axes_tree,
-        is_leaf=lambda v: v is None,
-    )
+def plan(b: int, n_dev: int, block: int = BLOCK, lanes: int = ALIGN) -> tuple[int, int]:
+    """``(per_device, blocks_per_device)`` for ``b`` samples on ``n_dev`` devices: each
+    device's share rounded up to a multiple of ``lanes``, in equal blocks of at most
+    ``block`` samples (rounded up to a multiple of ``lanes``)."""
+    per = -(-max(1, b) // n_dev)
+    n_blk = -(-per // max(lanes, -(-block // lanes) * lanes))
+    return -(-(-(-per // n_blk)) // lanes) * lanes * n_blk, n_blk
 
 
-@functools.cache
-def _runner(vector_width: int | None):
-    """The jitted sharded simulation (one per compiler setting; jit caches the rest)."""
-    opts = {"xla_cpu_prefer_vector_width": int(vector_width)} if vector_width else None
+def layout(b: int, n_dev: int, block: int = BLOCK, lanes: int = ALIGN) -> tuple[int, int, int]:
+    """``(devices, per_device, blocks_per_device)`` a :class:`DeviceMap` uses for ``b``
+    samples and ``n_dev`` devices: at most one device per ``lanes`` samples, :func:`plan`."""
+    n = max(1, min(n_dev, -(-b // lanes)))
+    return (n, *plan(b, n, block, lanes))
 
-    static = ("cfg", "controller", "disturbance", "axes", "mesh", "n_chunks")
 
-    @functools.partial(jax.jit, static_argnames=static, compiler_options=opts)
-    def run(cfg, controller, params, gains, x0, keys, sensor, disturbance, axes, mesh, n_chunks):
-        p_ax, g_ax, x_ax, s_ax = axes
-        in_axes = (p_ax, g_ax, x_ax, 0, s_ax)
+def _program(fn, n_blk: int):
+    """The one-device program: ``fn(sample, shared)`` vmapped over a block, ``lax.map`` over
+    the device's ``n_blk`` blocks (batched leaves shaped ``(n_blk, block, ...)``)."""
 
-        def one(p, g, x, k, s):
-            return simulate(cfg, controller, p, g, x, k, s, disturbance)
+    def program(batched, shared):
+        return jax.lax.map(lambda blk: jax.vmap(fn, in_axes=(0, None))(blk, shared), batched)
 
-        def local(*args):
-            if n_chunks == 1:
-                return jax.vmap(one, in_axes=in_axes)(*args)
-            # The device's samples in n_chunks chunks, simulated one after the other
-            # (lax.map): a chunk's working set (~30 arrays of its size) stays in the
-            # core's cache, which a whole large batch would not.
-            flat_ax, ax_def = jax.tree_util.tree_flatten(in_axes, is_leaf=lambda v: v is None)
-            flat = ax_def.flatten_up_to(args)
-            batched = [v.reshape((n_chunks, -1) + v.shape[1:]) for v, a in zip(flat, flat_ax) if a == 0]
+    return program
 
-            def chunk(part):
-                it = iter(part)
-                leaves = [next(it) if a == 0 else v for v, a in zip(flat, flat_ax)]
-                return jax.vmap(one, in_axes=in_axes)(*ax_def.unflatten(leaves))
 
-            out = jax.lax.map(chunk, batched)
-            return jax.tree_util.tree_map(lambda v: v.reshape((-1,) + v.shape[2:]), out)
+def _pool(n: int) -> ThreadPoolExecutor:
+    """The process's device threads (at least ``n``): one host thread per device, so that the
+    devices run concurrently even where the CPU client executes a computation in the calling thread."""
+    if not _POOL or _POOL[0]._max_workers < n:
+        _POOL[:] = [ThreadPoolExecutor(max_workers=n, thread_name_prefix="ripjax-device")]
+    return _POOL[0]
 
-        # check_vma=False: the simulation's carry starts from constants (replicated) that
-        # become per-sample (varying) inside the scan; that is what we want here.
-        return jax.shard_map(
-            local,
-            mesh=mesh,
-            in_specs=(_specs(p_ax), _specs(g_ax), _specs(x_ax), PartitionSpec(_AXIS), _specs(s_ax)),
-            out_specs=PartitionSpec(_AXIS),
-            check_vma=False,
-        )(params, gains, x0, keys, sensor)
 
-    return run
+def _traced(tree) -> bool:
+    return any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(tree))
+
+
+class Pending:
+    """A :class:`DeviceMap` call in flight: :meth:`result` waits and returns the outputs (NumPy)
+    with the batch axis in front, devices concatenated in order, padding removed."""
+
+    def __init__(self, futures, b: int):
+        self.futures, self.b = futures, b
+
+    def result(self):
+        host = [jax.tree_util.tree_map(lambda v: np.asarray(v).reshape((-1,) + v.shape[2:]), f.result())
+                for f in self.futures]  # fmt: skip
+        return jax.tree_util.tree_map(lambda *v: np.concatenate(v)[: self.b], *host)
+
+    def cancel(self):
+        for f in self.futures:
+            f.cancel()
+
+
+class DeviceMap:
+    r"""``fn(sample, shared)`` over the leading axis of a batch, spread over ``devices``.
+
+    The one device runner of ripjax (:func:`sharded_rollout_batch`, the sweeps, the tuners'
+    fitness and gradient). A batch of ``b`` samples is padded (repeating the last) to
+    ``n_dev * per_device`` (:func:`plan`); device ``d`` takes samples ``d per_device +
+    [0, per_device)`` in ``lax.map`` blocks. Every device runs **the same single-device
+    program**, compiled from one trace for each device and called from one host thread per
+    device. It is deliberately not an SPMD program (``shard_map``, ``jit`` with a
+    ``NamedSharding``, ``pmap``): XLA compiles a multi-device module through another
+    pipeline than a one-device module, and the two round differently (measured: 1-ulp
+    differences in float64 integrals and, through the encoders' quantization, up to 0.2 %
+    in float32 metrics). With ``per_device`` a multiple of ``lanes`` (whole SIMD vectors),
+    a sample's result is bitwise the same on 1, 2 or 4 devices. Batches of at most
+    ``lanes`` samples run on the first device only.
+
+    ``example``: a batch of the shapes that :meth:`start` will get (compiles now, cached
+    in the process under ``key``, default ``fn``: pass a hashable description where ``fn``
+    is a fresh closure); ``shared``: unbatched inputs, put on every device once.
+    ``vector_width``: preferred SIMD width in bits of CPU code (``None``: XLA's default).
+    """
+
+    def __init__(self, fn, example, shared=(), *, devices=None, block: int = BLOCK, lanes: int = ALIGN,
+                 vector_width: int | None = 512, key=None):  # fmt: skip
+        leaves = jax.tree_util.tree_leaves(example)
+        self.b = int(np.shape(leaves[0])[0])
+        devs = tuple(jax.local_devices() if devices is None else devices)
+        n, self.per, self.n_blk = layout(self.b, len(devs), block, lanes)
+        self.devs = devs[:n]
+        self.shared = [jax.device_put(shared, d) for d in self.devs]
+        opts = {"xla_cpu_prefer_vector_width": int(vector_width)} if vector_width and devs[0].platform == "cpu" else None
+        args = self._split(example)
+        sig = jax.tree_util.tree_structure((args[0], shared)), tuple(
+            (v.shape, str(v.dtype), getattr(v, "weak_type", False)) for v in jax.tree_util.tree_leaves((args[0], self.shared[0])))  # fmt: skip
+        ck = (fn if key is None else key, self.per, self.n_blk, sig, opts and opts["xla_cpu_prefer_vector_width"])
+        todo = [(d, a, s) for d, a, s in zip(self.devs, args, self.shared) if (ck, d) not in _COMPILED]
+        if todo:  # the same trace, lowered and compiled for each device not compiled for yet
+            prog = _program(fn, self.n_blk)
+            low = [jax.jit(prog, in_shardings=SingleDeviceSharding(d), out_shardings=SingleDeviceSharding(d))
+                   .lower(a, s) for d, a, s in todo]  # fmt: skip
+            # concurrently: XLA compiles without the GIL
+            for (d, _, _), c in zip(todo, _pool(len(low)).map(lambda lo: lo.compile(compiler_options=opts), low)):
+                _COMPILED[(ck, d)] = c
+            while len(_COMPILED) > 64:
+                _COMPILED.pop(next(iter(_COMPILED)))
+        self.compiled = [_COMPILED[(ck, d)] for d in self.devs]
+
+    def _split(self, batched):
+        """The batch padded to the plan, cut per device into blocks, each part on its device."""
+        n, bp = len(self.devs), len(self.devs) * self.per
+        idx = np.minimum(np.arange(bp), self.b - 1).reshape(n, self.n_blk, -1)
+        return [jax.device_put(jax.tree_util.tree_map(lambda v: v[idx[d]], batched), dev)
+                for d, dev in enumerate(self.devs)]  # fmt: skip
+
+    def start(self, batched) -> Pending:
+        """Start the program on every device (asynchronously) for ``batched`` (``b`` samples)."""
+        pool = _pool(len(self.devs))
+        return Pending([pool.submit(c, a, s) for c, a, s in zip(self.compiled, self._split(batched), self.shared)],
+                       self.b)  # fmt: skip
+
+    def text(self) -> str:
+        """The optimized HLO (text) of the program (the first device's)."""
+        return self.compiled[0].as_text()
+
+
+def device_map(fn, batched, shared=(), **kw):
+    """``fn(sample, shared)`` over ``batched``'s leading axis on all devices (a
+    :class:`DeviceMap` call; ``kw`` as there). Results as NumPy arrays. Inside a trace
+    (``jit``, ``grad``) the same program runs inline, as on one device."""
+    if _traced((batched, shared)):
+        b = int(np.shape(jax.tree_util.tree_leaves(batched)[0])[0])
+        per, n_blk = plan(b, 1, kw.get("block", BLOCK), kw.get("lanes", ALIGN))
+        idx = np.minimum(np.arange(per), b - 1).reshape(n_blk, -1)
+        out = _program(fn, n_blk)(jax.tree_util.tree_map(lambda v: v[idx], batched), shared)
+        return jax.tree_util.tree_map(lambda v: v.reshape((-1,) + v.shape[2:])[:b], out)
+    return DeviceMap(fn, batched, shared, **kw).start(batched).result()
+
+
+# ---- batches of rollouts -----------------------------------------------------------------
+
+
+def _rollout_map(params, controller, gains, x0, cfg, key, sensor, disturbance, gains_base, devices, vector_width,
+                 chunk_size):  # fmt: skip
+    """The :class:`DeviceMap` of a batch of rollouts and its batched leaves."""
+    axes, b, args = prepare_batch(params, gains, x0, sensor, gains_base, key, cfg, "sharded_rollout_batch")
+    flat_ax, ax_def = jax.tree_util.tree_flatten(axes, is_leaf=lambda v: v is None)
+    flat = ax_def.flatten_up_to(args)
+    batched = [v for v, a in zip(flat, flat_ax) if a == 0]
+    shared = [v for v, a in zip(flat, flat_ax) if a != 0]
+
+    def one(sample, shared):
+        it, its = iter(sample), iter(shared)
+        p, g, x, k, s = ax_def.unflatten([next(it) if a == 0 else next(its) for a in flat_ax])
+        return simulate(cfg, controller, p, g, x, k, s, disturbance)
+
+    m = DeviceMap(one, batched, shared, devices=devices, block=chunk_size or max(b, 1), vector_width=vector_width,
+                  key=("rollout", cfg, controller, disturbance, AxesKey(axes)))  # fmt: skip
+    return m, batched
 
 
 def sharded_rollout_batch(
@@ -191,7 +299,7 @@ def sharded_rollout_batch(
     """:func:`ripjax.rollout_batch` with the batch split over ``devices`` (default: all local).
 
     Arguments and result are those of :func:`~ripjax.rollout_batch`, and so are the rules
-    for which leaves are batched (one shared implementation, ``ripjax.batch.resolve_batch``):
+    for which leaves are batched (one shared implementation, ``ripjax.batch.prepare_batch``):
     a leaf of ``params``, ``x0`` or ``sensor`` with one extra leading axis;
     a leaf of ``gains`` only when ``gains_base`` is given, with one more axis than its
     counterpart there. Results carry the batch axis in front, padding removed. Extra:
@@ -199,58 +307,24 @@ def sharded_rollout_batch(
     :func:`set_host_device_count` first to get one per core); ``vector_width``, the
     preferred SIMD width in bits for CPU code (``None``: XLA's default); ``chunk_size``,
     the most samples a device simulates at once (``None``: no limit): larger per-device
-    batches run as a sequence of equal chunks of at most this size (rounded up to a
-    multiple of 16), so that the step's
+    batches run as a sequence of equal blocks (:class:`DeviceMap`), so that the step's
     arrays stay in the core's cache.
 
-    One compilation per (config, controller, disturbance, which leaves are batched,
-    per-device batch size, devices, vector width), as for :func:`~ripjax.rollout_batch`.
+    One compilation per device and (config, controller, disturbance, which leaves are
+    batched, per-device batch size, devices, vector width), cached in the process.
     """
-    run, call_args, b, bp = _prepare(
-        params, controller, gains, x0, cfg, key, sensor, disturbance, gains_base, devices,
-        vector_width, chunk_size,
-    )
-    out = run(*call_args)
-    if bp != b:
-        out = jax.tree_util.tree_map(lambda v: v[:b], out)
-    return out
+    m, batched = _rollout_map(params, controller, gains, x0, cfg, key, sensor, disturbance, gains_base, devices,
+                              vector_width, chunk_size)  # fmt: skip
+    return jax.tree_util.tree_map(jnp.asarray, m.start(batched).result())
 
 
 def compiled_text(params, controller, gains, x0, cfg: RolloutConfig = RolloutConfig(), **kw) -> str:
-    """The optimized HLO (text) that :func:`sharded_rollout_batch` runs for these arguments.
-
-    A diagnostic (``experiments/bench_engine.py`` counts the step's kernels and ops in it);
-    ``kw`` are :func:`sharded_rollout_batch`'s keyword arguments. Compiles, does not run.
-    """
+    """The optimized HLO (text) that :func:`sharded_rollout_batch` runs on one device for
+    these arguments (``kw``: its keyword arguments). A diagnostic (``experiments/bench_engine.py``
+    counts the step's kernels and ops in it). Compiles, does not run."""
     names = ("key", "sensor", "disturbance", "gains_base", "devices", "vector_width", "chunk_size")
-    defaults = dict(key=None, sensor=None, disturbance=None, gains_base=None, devices=None)
-    defaults.update(vector_width=512, chunk_size=4096)
     unknown = set(kw) - set(names)
     if unknown:
         raise TypeError(f"compiled_text: unexpected keyword arguments {sorted(unknown)}")
-    defaults.update(kw)
-    run, call_args, _, _ = _prepare(params, controller, gains, x0, cfg, *(defaults[n] for n in names))
-    return run.lower(*call_args).compile().as_text()
-
-
-def _prepare(
-    params, controller, gains, x0, cfg, key, sensor, disturbance, gains_base, devices, vector_width,
-    chunk_size,
-):
-    """Batch axes, padding, keys and mesh: the jitted runner and its arguments."""
-    x0 = jnp.asarray(x0)
-    (p_ax, g_ax, x_ax, s_ax), b = resolve_batch(params, gains, x0, sensor, gains_base, "sharded_rollout_batch")
-    mesh = device_mesh(devices)
-    n_dev = mesh.devices.size
-    per_dev = -(-b // n_dev)
-    n_chunks = 1 if not chunk_size else -(-per_dev // int(chunk_size))
-    per_chunk = -(-per_dev // n_chunks)
-    per_chunk = -(-per_chunk // ALIGN) * ALIGN
-    bp = n_dev * n_chunks * per_chunk
-    params, gains, x0, keys, sensor = pad_batch((p_ax, g_ax, x_ax, s_ax), b, bp, params, gains, x0,
-                                                batch_keys(key, b), sensor)  # fmt: skip
-    if mesh.devices.flat[0].platform != "cpu":
-        vector_width = None
-    axes = AxesKey((p_ax, g_ax, x_ax, s_ax))
-    call_args = (cfg, controller, params, gains, x0, keys, sensor, disturbance, axes, mesh, n_chunks)
-    return _runner(vector_width), call_args, b, bp
+    opts = dict(dict.fromkeys(names), vector_width=512, chunk_size=4096) | kw
+    return _rollout_map(params, controller, gains, x0, cfg, *(opts[n] for n in names))[0].text()

@@ -44,7 +44,7 @@ def _cases():
     out = []
     # x0 batched, odd sizes (padding), float64 and float32
     ctrl, gains = ripjax.parse_input_spec("const:1.5", 0.2)
-    for b in (1, 7):
+    for b in (1, 7, 40):  # 40: more than one device's 16 lanes (split over the devices)
         x0 = np.zeros((b, 4))
         x0[:, 2] = np.linspace(0.1, 3.1, b)
         out.append(((p, ctrl, gains, x0, cfg), {}))

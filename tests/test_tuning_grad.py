@@ -119,3 +119,43 @@ def test_bad_settings(kw, words):
     with pytest.raises(GradError, match="surrogate.mode_tau"):
         Surrogate(mode_tau=0.0)
 
+
+
+def _device_results(out: str):
+    """Fitness of 6 candidates and the gradient of 3 starts, 8 scenarios each (48 and 24
+    rollouts: more than one device's 16 lanes), on all of this process's devices."""
+    import jax
+
+    from ripjax.parallel import layout
+
+    p = ripjax.preset("rotpen")
+    sp = SearchSpace((Setting("pd.kp_theta", 1.0, 30.0, "log"), Setting("pd.kd_theta", 0.01, 3.0, "log"),
+                      Setting("pd.kp_alpha", 0.01, 3.0, "log"), Setting("pd.kd_alpha", 0.01, 1.0, "log")))  # fmt: skip
+    prob = Problem(build("pd+lqr", p, preset_name="rotpen"), sp, p,
+                   FitnessConfig(duration=0.2, x0=(0.0, 0.0, 0.3, 1.0), robust=8, dtype="float32"),
+                   preset_name="rotpen", shard_min=1)  # fmt: skip
+    assert layout(48, len(prob.devices))[0] == len(prob.devices) == jax.device_count()
+    z = np.random.default_rng(0).uniform(0.1, 0.9, (6, 4))
+    loss, g = Tuner(prob, GradConfig(starts=3)).loss_and_grad(jnp.asarray(np.log(z[:3]) - np.log1p(-z[:3])))
+    np.savez(out, fitness=np.asarray(prob.fitness(z)), loss=np.asarray(loss), grad=np.asarray(g))
+
+
+def test_fitness_and_gradient_are_bitwise_the_same_on_1_and_2_devices(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": os.pathsep.join([str(root), str(root / "tests")])}
+    res = {}
+    for n in (1, 2):
+        flags = " ".join(f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f)
+        env["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+        code = f"import test_tuning_grad as t; t._device_results({str(tmp_path / f'{n}.npz')!r})"
+        r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr[-3000:]
+        res[n] = dict(np.load(tmp_path / f"{n}.npz"))
+    assert np.all(np.isfinite(res[1]["grad"])) and np.linalg.norm(res[1]["grad"]) > 0
+    for k in ("fitness", "loss", "grad"):
+        np.testing.assert_array_equal(res[2][k], res[1][k], err_msg=k)

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 
 from .ga import reflect
 
-__all__ = ["CMAESConfig", "CMAESError", "CMAState", "strategy", "init", "step"]
+__all__ = ["CMAESConfig", "CMAESError", "CMAState", "strategy", "init", "ask", "tell", "step"]
 
 
 class CMAESError(ValueError):
@@ -96,15 +96,21 @@ def init(key, cfg: CMAESConfig, dim: int) -> CMAState:
                     best_z=mean, best_fitness=jnp.asarray(jnp.inf))  # fmt: skip
 
 
-def step(state: CMAState, cfg: CMAESConfig, fitness_fn: Callable):
-    """One generation (ask, evaluate the reflected candidates, tell) and its record: best
-    fitness so far, mean fitness of the generation, best candidate so far (normalized)."""
-    dim = state.best_z.shape[0]
-    es, params = strategy(cfg, dim)
+def ask(state: CMAState, cfg: CMAESConfig):
+    """``(z, pending)``: the generation's candidates reflected into the cube, and what
+    :func:`tell` needs with their fitness."""
+    es, params = strategy(cfg, state.best_z.shape[0])
     key, k_ask, k_tell = jax.random.split(state.key, 3)
     pop, es_state = es.ask(k_ask, state.es, params)
-    z = reflect(pop)
-    fit = jnp.asarray(fitness_fn(z), jnp.float64)
+    return reflect(pop), (pop, es_state, key, k_tell)
+
+
+def tell(state: CMAState, cfg: CMAESConfig, z, fit, pending):
+    """The next state from the fitness ``fit`` of :func:`ask`'s candidates ``z``, and its
+    record: best fitness so far, mean fitness of the generation, best candidate so far."""
+    es, params = strategy(cfg, state.best_z.shape[0])
+    pop, es_state, key, k_tell = pending
+    fit = jnp.asarray(fit, jnp.float64)
     es_state, _ = es.tell(k_tell, pop, fit, es_state, params)
     i = jnp.argmin(fit)
     better = fit[i] < state.best_fitness
@@ -112,3 +118,9 @@ def step(state: CMAState, cfg: CMAESConfig, fitness_fn: Callable):
     best_f = jnp.where(better, fit[i], state.best_fitness)
     new = CMAState(es=es_state, key=key, generation=state.generation + 1, best_z=best_z, best_fitness=best_f)
     return new, {"best": best_f, "mean": jnp.mean(fit), "best_z": best_z}
+
+
+def step(state: CMAState, cfg: CMAESConfig, fitness_fn: Callable):
+    """One generation: :func:`ask`, evaluate the reflected candidates, :func:`tell`."""
+    z, pending = ask(state, cfg)
+    return tell(state, cfg, z, fitness_fn(z), pending)

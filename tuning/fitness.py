@@ -36,28 +36,27 @@ Reduction over the M costs: ``mean``, or ``cvar`` -- the conditional value at ri
 :math:`\mathrm{CVaR}_\beta`, the mean of the worst :math:`\lceil \beta M \rceil` costs
 (``cvar_beta``, default 0.2).
 
-Speed. :meth:`Problem.fitness` evaluates N candidates as N*M rollouts of
-:func:`ripjax.engine.simulate` under one ``vmap``; for large batches it splits them over
-the local devices with ``jax.shard_map`` (on CPU one XLA host device per core, see
-:mod:`ripjax.parallel`); the GA calls it inside its generation ``lax.scan``. ``dtype =
-"float32"`` runs the rollouts in single precision (about 1.7x faster on CPU); reported
-results are always rescored in float64 (:meth:`Problem.details`).
+Speed. :meth:`Problem.fitness` designs the N candidates' gains (one jitted ``vmap``) and
+runs the N*M rollouts of :func:`ripjax.engine.simulate` through the device runner
+:class:`ripjax.parallel.DeviceMap` (on CPU one XLA host device per core): a candidate's
+fitness is bitwise the same on 1, 2 or 4 devices. Inside a trace the same program runs
+inline. ``dtype = "float32"`` runs the rollouts in single precision (about 1.7x faster on
+CPU); reported results are always rescored in float64 (:meth:`Problem.details`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, PartitionSpec
-
+from ripjax.batch import cast_floats
 from ripjax.closed_loop import ClosedLoop
-from ripjax.params import OPTIONAL, PlantParams
 from ripjax.engine import Metrics, simulate
+from ripjax.parallel import device_map, layout
+from ripjax.params import OPTIONAL, PlantParams
 
 from .space import SearchSpace, check_space, design_writer
 
@@ -65,7 +64,6 @@ __all__ = ["FitnessConfig", "FitnessError", "Problem", "METRIC_NAMES", "DEFAULT_
 
 METRIC_NAMES = ("iae_alpha", "ise_alpha", "itae_alpha", "iae_theta", "ise_theta", "itae_theta", "u_energy")
 DEFAULT_PERTURB = ("m_p", "l_1", "J_p", "b_p", "J_a", "b_a", "R_m", "k_t", "k_m")
-_AXIS = "batch"
 
 
 class FitnessError(ValueError):
@@ -170,14 +168,6 @@ class FitnessConfig:
         return d
 
 
-def _cast_floats(tree, dtype):
-    def c(v):
-        a = jnp.asarray(v)
-        return a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
-
-    return jax.tree_util.tree_map(c, tree)
-
-
 def _dist_spec(text: str):
     import tomllib
 
@@ -261,7 +251,8 @@ class Problem:
     ``devices``: the devices the rollouts are spread over when a batch has at least
     ``shard_min`` rollouts (default: all local devices; on CPU one per core once
     :func:`ripjax.parallel.set_host_device_count` ran before JAX started). Smaller batches
-    run on one device, where the split's overhead would outweigh it.
+    run on the first one, where the split's overhead would outweigh it (either way the
+    same program: the same results).
     """
 
     def __init__(self, loop: ClosedLoop, space: SearchSpace, plant: PlantParams, cfg: FitnessConfig = FitnessConfig(),
@@ -278,12 +269,13 @@ class Problem:
         self.plants = jax.tree_util.tree_map(lambda v: jnp.asarray(v, self.dtype), plants)
         self.x0s = jnp.asarray(x0s, self.dtype)
         self.sensor = loop.sensor
-        self._write = design_writer(space, loop._replace(gains=_cast_floats(loop.gains, self.dtype)), plant)
+        self._write = design_writer(space, loop._replace(gains=cast_floats(loop.gains, self.dtype)), plant)
         self.devices = list(jax.local_devices() if devices is None else devices)
         self.shard_min = int(shard_min)
         self.preset_name = preset_name
         self._twins: dict = {}
-        self._evaluate_jit = None
+        self._design = jax.jit(jax.vmap(self.gains_ok))
+        self._score = jax.jit(lambda met: self.reduce(self.cost_of(met)).astype(jnp.float64))
 
     @property
     def m(self) -> int:
@@ -326,9 +318,18 @@ class Problem:
         """``(gains, ok)`` of one candidate: ``ok`` False where an LQR/Kalman design failed."""
         return self._write(self.space.to_physical(jnp.asarray(z, self.dtype)))
 
-    def _one(self, gains, ok, plant, x0):
+    def _one(self, sample, shared=()):
+        gains, ok, plant, x0 = sample
         m = simulate(self.rollout_cfg, self.controller, plant, gains, x0, None, self.sensor).metrics
         return m._replace(success=m.success & ok, diverged=m.diverged | ~ok)  # a failed design: failed, diverged
+
+    def run_flat(self, fn, batched, min_devices: int | None = None):
+        """``fn(sample, ())`` over a flat batch of (candidate, scenario) rollouts on the
+        problem's devices (:func:`ripjax.parallel.device_map`; one device below
+        ``min_devices``, default ``shard_min``)."""
+        b = int(np.shape(jax.tree_util.tree_leaves(batched)[0])[0])
+        devs = self.devices if b >= (self.shard_min if min_devices is None else min_devices) else self.devices[:1]
+        return device_map(fn, batched, devices=devs)
 
     def cost_of(self, m: Metrics):
         """Per-rollout cost ``J`` of metrics ``m`` (any shape; see the module docstring)."""
@@ -350,84 +351,42 @@ class Problem:
         """Metrics of every (candidate, scenario) pair: leaves of shape ``(N, M)``."""
         z = jnp.asarray(z, self.dtype)
         n, m = z.shape[0], self.m
-        b = n * m
-        gains, ok = jax.vmap(self.gains_ok)(z)  # one design per candidate, shared by its M scenarios
-        cidx = np.repeat(np.arange(n), m)
-        gf = jax.tree_util.tree_map(lambda a: a[cidx], (gains, ok))
-        sidx = np.tile(np.arange(m), n)
-        plants = jax.tree_util.tree_map(lambda a: a[sidx], self.plants)
-        x0s = self.x0s[sidx]
-        out = self._run_flat(gf, plants, x0s, b)
-        return jax.tree_util.tree_map(lambda v: v.reshape((n, m)), out)
+        gains, ok = self._design(z)  # one design per candidate, shared by its M scenarios
+        cidx, sidx = np.repeat(np.arange(n), m), np.tile(np.arange(m), n)
+        batched = jax.tree_util.tree_map(lambda a: a[cidx], (gains, ok)) + self.scenarios(sidx)
+        return jax.tree_util.tree_map(lambda v: v.reshape((n, m)), self.run_flat(self._one, batched))
 
-    def _run_flat(self, gf, plants, x0s, b: int):
-        run = jax.vmap(lambda g, p, x: self._one(g[0], g[1], p, x))
-        nd = len(self.devices)
-        if nd == 1 or b < self.shard_min:
-            return run(gf, plants, x0s)
-        bp = -(-b // nd) * nd
-        if bp != b:
-            idx = np.minimum(np.arange(bp), b - 1)
-            gf, x0s = jax.tree_util.tree_map(lambda a: a[idx], gf), x0s[idx]
-            plants = jax.tree_util.tree_map(lambda a: a[idx], plants)
-        mesh = _mesh(tuple(self.devices))
-        spec = PartitionSpec(_AXIS)
-        out = jax.shard_map(run, mesh=mesh, in_specs=(spec, spec, spec), out_specs=spec, check_vma=False)(
-            gf, plants, x0s
-        )
-        return jax.tree_util.tree_map(lambda v: v[:b], out) if bp != b else out
+    def computed(self, n: int) -> int:
+        """Rollouts the device runner simulates for ``n`` candidates, padding included."""
+        b = n * self.m
+        return int(np.prod(layout(b, len(self.devices) if b >= self.shard_min else 1)[:2]))
+
+    def scenarios(self, sidx):
+        """``(plants, x0s)`` of the scenarios ``sidx`` (a leading axis)."""
+        return jax.tree_util.tree_map(lambda a: a[sidx], self.plants), self.x0s[sidx]
 
     def costs(self, z):
         """Per-rollout costs ``(N, M)``."""
         return self.cost_of(self.metrics(z))
 
-    def _evaluate(self, z):
-        met = self.metrics(z)
-        return met, self.reduce(self.cost_of(met)).astype(jnp.float64)
-
     def evaluate(self, z):
-        """``(metrics (N, M), fitness (N,))`` of normalized candidates ``z`` ``(N, dim)``.
-
-        One jitted function per problem: every caller with the same ``N`` (the GA's
-        initial population, its generations, the final rescoring) shares one trace, so a
-        program that calls it is traced and lowered quickly (inside an outer ``jit`` it is
-        inlined, and unused metrics are dropped by the compiler).
-        """
-        if self._evaluate_jit is None:
-            self._evaluate_jit = jax.jit(self._evaluate)
-        return self._evaluate_jit(z)
+        """``(metrics (N, M), fitness (N,))`` of normalized candidates ``z`` ``(N, dim)``
+        (traceable: inside a trace the rollouts run inline)."""
+        met = self.metrics(z)
+        return met, self._score(met)
 
     def fitness(self, z):
         """Fitness ``(N,)`` of normalized candidates ``z`` ``(N, dim)``; traceable."""
         return self.evaluate(z)[1]
 
-    def padded_fitness(self, rows: int):
-        """``fitness`` that evaluates its input padded to ``rows`` candidates (repeating
-        the last one) and returns the first N: one batch shape for several callers, and a
-        batch size the CPU's vector units like (a multiple of 8)."""
-
-        def f(z):
-            n = z.shape[0]
-            if n > rows:
-                raise ValueError(f"padded_fitness: {n} candidates > rows = {rows}")
-            if n < rows:
-                z = jnp.concatenate([z, jnp.broadcast_to(z[-1:], (rows - n, z.shape[1]))], axis=0)
-            return self.fitness(z)[:n]
-
-        return f
-
-    def details(self, z, *, rows: int | None = None) -> dict:
+    def details(self, z) -> dict:
         """Exact (float64) scores of candidates ``z`` ``(N, dim)`` as NumPy, for reports:
         ``fitness``, ``success_rate``, ``diverged_rate``, the mean over scenarios of every
         metric in :data:`METRIC_NAMES` and of ``swingup_time`` (inf where it never
-        engaged), and ``values``, the physical settings. ``rows``: evaluate the batch
-        padded to this many candidates (to reuse a compiled batch shape)."""
+        engaged), and ``values``, the physical settings."""
         exact = self.with_dtype("float64")
         z = jnp.asarray(z, jnp.float64)
-        n = z.shape[0]
-        zp = z if rows is None or rows <= n else jnp.concatenate([z, jnp.broadcast_to(z[-1:], (rows - n, z.shape[1]))])
-        met, fit = exact.evaluate(zp)
-        return exact.summarize(z, met, fit)
+        return exact.summarize(z, *exact.evaluate(z))
 
     def summarize(self, z, met: Metrics, fit) -> dict:
         """The :meth:`details` dict of candidates ``z`` (N, dim) from their metrics and
@@ -440,11 +399,6 @@ class Problem:
         for k in METRIC_NAMES + ("swingup_time",):
             out[k] = np.asarray(getattr(met, k)).mean(axis=1)
         return out
-
-
-@functools.cache
-def _mesh(devices: tuple) -> Mesh:
-    return Mesh(np.array(devices), (_AXIS,))
 
 
 def metrics_to_json(d: dict, i: int) -> dict:

@@ -57,7 +57,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-__all__ = ["GAConfig", "GAError", "GAState", "init", "ask", "tell", "step", "run", "reflect", "SELECTIONS", "CROSSOVERS"]
+__all__ = ["GAConfig", "GAError", "GAState", "init", "ask", "tell", "record", "step", "run", "reflect", "SELECTIONS", "CROSSOVERS"]
 
 SELECTIONS = ("stochastic_uniform", "tournament")
 CROSSOVERS = ("scattered", "arithmetic")
@@ -220,13 +220,17 @@ def tell(state: GAState, children, child_fitness, key) -> GAState:
     return GAState(population=pop, fitness=fit, key=key, generation=state.generation + 1)
 
 
+def record(state: GAState) -> dict:
+    """A generation's record: best fitness, mean fitness, best candidate (normalized)."""
+    i = jnp.argmin(state.fitness)
+    return {"best": state.fitness[i], "mean": jnp.mean(state.fitness), "best_z": state.population[i]}
+
+
 def step(state: GAState, cfg: GAConfig, fitness_fn: Callable):
-    """One generation (ask, evaluate, tell) and its record: best fitness, mean fitness,
-    best candidate (normalized)."""
+    """One generation (ask, evaluate, tell) and its :func:`record`."""
     children, key = ask(state, cfg)
     state = tell(state, children, fitness_fn(children), key)
-    i = jnp.argmin(state.fitness)
-    return state, {"best": state.fitness[i], "mean": jnp.mean(state.fitness), "best_z": state.population[i]}
+    return state, record(state)
 
 
 def run(state: GAState, cfg: GAConfig, fitness_fn: Callable, n: int):

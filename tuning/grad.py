@@ -41,17 +41,22 @@ and the best exactly-scored candidate seen so far is the tuner's answer.
 
 Differentiation mode and memory. The default, ``mode="forward"``, takes the gradient
 by forward-mode differentiation: one ``jvp`` per setting, carried through the rollout's
-``lax.scan`` next to the state, so nothing is stored per step and memory does not grow
-with the horizon at all. For the few settings a controller has (4 for the thesis's
+``lax.scan`` (:func:`ripjax.engine.simulate` itself, with the surrogate controller) next
+to the state, so nothing is stored per step and memory does not grow with the horizon at all. For the few settings a controller has (4 for the thesis's
 space) this is also the faster mode on CPU: measured on the 2-core machine for 64
 rollouts of 5 s, about 0.4 s per gradient against 1.2 s for reverse mode, and ~9 s to
 compile against ~20-40 s. ``mode="reverse"`` is ``jax.grad`` through the rollout: the
-differentiable rollout (:func:`smooth_cost`) is then a ``lax.scan`` over segments of
-``segment`` controller ticks, each under ``jax.checkpoint``, so the backward pass
+differentiable rollout (:func:`smooth_cost`) is then the engine's step in a ``lax.scan``
+over segments of ``segment`` controller ticks, each under ``jax.checkpoint``, so the backward pass
 stores one carry per segment and recomputes a segment's steps when it needs them:
 memory grows like ``n_ticks / segment + segment`` carries, not like the horizon times
 the step's intermediates. Use it for spaces of many settings. Both modes give the same
 gradient (``tests/test_tuning_grad.py`` checks both against finite differences).
+
+Devices. The ``starts * M`` differentiable rollouts of a step run through the device
+runner (:meth:`tuning.fitness.Problem.run_flat`, :class:`ripjax.parallel.DeviceMap`), as the
+exact ones do: a gradient is bitwise the same on 1, 2 or 4 devices. A step is one host
+call (rollouts, then the jitted Adam update); there is no host round trip inside a rollout.
 
 Budget. One step evaluates ``starts * M`` differentiable rollouts (forward and backward
 each; a backward pass costs about 2-3 forward passes); the count of rollouts reported
@@ -74,7 +79,8 @@ from ripjax.closed_loop import parse_name
 from ripjax.controllers.base import Controller, Observation
 from ripjax.controllers.swingup import _model, arm_acceleration_to_voltage, energy
 from ripjax.dynamics import wrap_angle
-from ripjax.integrate import rk4_step, state_from_tuple, state_to_tuple
+from ripjax.engine import simulate
+from ripjax.integrate import delayed_input, rk4_step, state_from_tuple, state_to_tuple
 from ripjax.sensors import measure
 
 from .fitness import Problem
@@ -259,23 +265,27 @@ def _segment_len(n_ticks: int, want: int) -> int:
 def smooth_cost(problem: Problem, z, plant, x0, *, surrogate: Surrogate = Surrogate(), segment: int = 50, key=None):
     """Surrogate per-rollout cost of candidate ``z`` (normalized, ``(dim,)``) on one scenario.
 
-    The same rollout as :func:`ripjax.engine.simulate` (RK4 at ``dt``, the controller
-    every ``ctrl_every`` steps with a zero-order hold, the same divergence freeze, the
-    trapezoidal integrals of :class:`~ripjax.engine.Metrics`), with the surrogate
-    controller, returning :math:`\\sum_k w_k m_k` (no penalty). Differentiable in ``z``;
-    memory bounded by checkpointed segments (module docstring).
+    The rollout of :func:`ripjax.engine.simulate` (RK4 at ``dt``, the controller every
+    ``ctrl_every`` steps with a zero-order hold and the plant's input delay, the same
+    divergence freeze, the trapezoidal integrals of :class:`~ripjax.engine.Metrics`) with
+    the surrogate controller, returning :math:`\\sum_k w_k m_k` (no penalty).
+    Differentiable in ``z``. ``segment=None`` (forward mode) runs ``simulate`` itself;
+    otherwise the same steps run in checkpointed segments of ``segment`` ticks, so that
+    reverse mode's memory stays bounded (module docstring).
     """
-    rc = problem.rollout_cfg
-    dtype = problem.dtype
-    dt = rc.dt
-    plant = jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype), plant)
-    x0 = jnp.asarray(x0, dtype)
     gains = problem.gains(z)
     ctrl = smooth_controller(problem.loop.name, float(problem.plant.V_max), surrogate)
-    sensor = problem.sensor
+    x0 = jnp.asarray(x0, problem.dtype)
+    weights = problem.cfg.weights
+    if segment is None:
+        m = simulate(problem.rollout_cfg, ctrl, plant, gains, x0, key, problem.sensor).metrics
+        return sum(w * getattr(m, k) for k, w in weights)
+    # Reverse mode: the engine's scan has no checkpointed segments (see the report of issue
+    # 12 for the hook it would need); this is its step, for the integrals the cost uses.
+    rc, dtype, dt, sensor = problem.rollout_cfg, problem.dtype, problem.rollout_cfg.dt, problem.sensor
+    plant = jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype), plant)
     key = jax.random.key(0) if key is None else key
     zero = jnp.zeros((), dtype)
-    weights = dict(problem.cfg.weights)
 
     def errs(xs):
         ea = wrap_angle(xs[2] - jnp.pi)
@@ -290,21 +300,13 @@ def smooth_cost(problem: Problem, z, plant, x0, *, surrogate: Surrogate = Surrog
         bad = bad | (jnp.abs(xn[1]) > rc.theta_dot_max) | (jnp.abs(xn[3]) > rc.alpha_dot_max)
         div = (t_div < jnp.inf) | bad
         xn = tuple(jnp.where(div, xo, xi) for xo, xi in zip(xs, xn))
-        live = jnp.where(div, zero, 1.0)
+        h = 0.5 * dt * jnp.where(div, zero, 1.0)
         ep, en = errs(xs), errs(xn)
-        h = 0.5 * dt * live
         ia, sa, ta, it, st, tt, ue = acc
-        acc = (
-            ia + h * (ep[0] + en[0]),
-            sa + h * (ep[1] + en[1]),
-            ta + h * (t0 * ep[0] + t1 * en[0]),
-            it + h * (ep[2] + en[2]),
-            st + h * (ep[3] + en[3]),
-            tt + h * (t0 * ep[2] + t1 * en[2]),
-            ue + dt * live * u * u,
-        )
-        t_div = jnp.where(div & ~(t_div < jnp.inf), t1, t_div)
-        return (xn, acc, t_div)
+        acc = (ia + h * (ep[0] + en[0]), sa + h * (ep[1] + en[1]), ta + h * (t0 * ep[0] + t1 * en[0]),
+               it + h * (ep[2] + en[2]), st + h * (ep[3] + en[3]), tt + h * (t0 * ep[2] + t1 * en[2]),
+               ue + 2.0 * h * u * u)  # fmt: skip
+        return xn, acc, jnp.where(div & ~(t_div < jnp.inf), t1, t_div)
 
     def tick(c, i_tick):
         xs, cstate, acc, t_div, u_prev = c
@@ -316,28 +318,20 @@ def smooth_cost(problem: Problem, z, plant, x0, *, surrogate: Surrogate = Surrog
         if rc.input == "voltage":
             u = jnp.clip(u, -plant.V_max, plant.V_max)
         pc = (xs, acc, t_div)
-        for j in range(rc.ctrl_every):
-            pc = plant_step(pc, u, i_tick * rc.ctrl_every + j)
-        xs, acc, t_div = pc
-        return (xs, cstate, acc, t_div, u)
+        for j in range(rc.ctrl_every):  # the plant's input delay: the old command first
+            pc = plant_step(pc, delayed_input(u_prev, u, j, dt, plant.delay), i_tick * rc.ctrl_every + j)
+        return pc[0], cstate, pc[1], pc[2], u
+
+    seg = _segment_len(rc.n_ticks, segment)
+
+    @jax.checkpoint
+    def run_segment(c, b):
+        return jax.lax.scan(lambda c2, j: (tick(c2, b * seg + j), None), c, jnp.arange(seg))[0], None
 
     c0 = (state_to_tuple(x0), ctrl.init(gains, x0), (zero,) * 7, jnp.asarray(jnp.inf, dtype), zero)
-    if segment is None:  # forward mode: no residuals are kept, one plain scan
-        c, _ = jax.lax.scan(lambda c, i: (tick(c, i), None), c0, jnp.arange(rc.n_ticks))
-    else:
-        seg = _segment_len(rc.n_ticks, segment)
-
-        @jax.checkpoint
-        def run_segment(c, b):
-            def inner(c2, j):
-                return tick(c2, b * seg + j), None
-
-            c, _ = jax.lax.scan(inner, c, jnp.arange(seg))
-            return c, None
-
-        c, _ = jax.lax.scan(run_segment, c0, jnp.arange(rc.n_ticks // seg))
+    c, _ = jax.lax.scan(run_segment, c0, jnp.arange(rc.n_ticks // seg))
     acc = dict(zip(("iae_alpha", "ise_alpha", "itae_alpha", "iae_theta", "ise_theta", "itae_theta", "u_energy"), c[2]))
-    return sum(w * acc[k] for k, w in weights.items())
+    return sum(w * acc[k] for k, w in weights)
 
 
 # ------------------------------------------------------------------ the optimizer
@@ -358,43 +352,48 @@ class GradState(NamedTuple):
 class Tuner:
     """Gradient tuner of a :class:`~tuning.fitness.Problem` (see the module docstring).
 
-    ``init(key)`` draws the starts and scores them exactly (``(state, fitness)``); ``run(state, n)`` does ``n``
-    Adam steps (one ``lax.scan``) and then scores all starts exactly; both pure (jit them
-    with ``self`` static).
+    ``init(key)`` draws the starts and scores them exactly (``(state, fitness)``); ``run(state, n)``
+    does ``n`` Adam steps and then scores all starts exactly. A step's rollouts run on the
+    problem's devices; ``loss_and_grad`` is also traceable (inside ``jit`` its rollouts run inline).
     """
 
     def __init__(self, problem: Problem, cfg: GradConfig = GradConfig()):
         self.problem, self.cfg = problem, cfg
         self.opt = optax.chain(optax.clip_by_global_norm(cfg.clip), optax.adam(cfg.learning_rate))
+        self._reduce = jax.jit(self._reduce_grad)
+        self._update = jax.jit(self._adam)
 
-    # per-start surrogate loss and its gradient, all starts x scenarios as one flat batch
-    def loss_and_grad(self, w):
+    def _one(self, sample, shared=()):
+        """``(cost, d cost / d z)`` of one (start, scenario) rollout."""
+        zi, plant, x0 = sample
         p, cfg = self.problem, self.cfg
-        s, m = w.shape[0], p.m
+        if cfg.mode == "reverse":
+            return jax.value_and_grad(
+                lambda zz: smooth_cost(p, zz, plant, x0, surrogate=cfg.surrogate, segment=cfg.segment))(zi)
+
+        def f(zz):
+            return smooth_cost(p, zz, plant, x0, surrogate=cfg.surrogate, segment=None)
+
+        # forward mode: one jvp per coordinate, the primal computed once
+        basis = jnp.eye(zi.shape[0], dtype=zi.dtype)
+        return jax.vmap(lambda t: jax.jvp(f, (zi,), (t,)), out_axes=(None, 0))(basis)
+
+    def _reduce_grad(self, w, costs, gz):
+        s, m = w.shape[0], self.problem.m
         z = jax.nn.sigmoid(w)
-
-        def one(zi, plant, x0):
-            if cfg.mode == "reverse":
-                return jax.value_and_grad(
-                    lambda zz: smooth_cost(p, zz, plant, x0, surrogate=cfg.surrogate, segment=cfg.segment)
-                )(zi)
-
-            def f(zz):
-                return smooth_cost(p, zz, plant, x0, surrogate=cfg.surrogate, segment=None)
-
-            # forward mode: one jvp per coordinate, the primal computed once
-            basis = jnp.eye(zi.shape[0], dtype=zi.dtype)
-            return jax.vmap(lambda t: jax.jvp(f, (zi,), (t,)), out_axes=(None, 0))(basis)
-
-        zf = jnp.repeat(z.astype(p.dtype), m, axis=0)
-        sidx = np.tile(np.arange(m), s)
-        plants = jax.tree_util.tree_map(lambda a: a[sidx], p.plants)
-        costs, gz = _flat_map(p, jax.vmap(one), zf, plants, p.x0s[sidx])
         costs = costs.reshape(s, m).astype(jnp.float64)
         gz = gz.reshape(s, m, -1).astype(jnp.float64)
-        loss, dl_dc = jax.vmap(jax.value_and_grad(p.reduce))(costs)  # (S,), (S, M)
+        loss, dl_dc = jax.vmap(jax.value_and_grad(self.problem.reduce))(costs)  # (S,), (S, M)
         g_z = jnp.einsum("sm,smd->sd", dl_dc, gz)
         return loss, g_z * z * (1.0 - z)  # chain rule through z = sigmoid(w)
+
+    def loss_and_grad(self, w):
+        """Per-start surrogate loss ``(S,)`` and its gradient in ``w``, all starts x scenarios as one flat batch."""
+        p = self.problem
+        s = w.shape[0]
+        zf = jnp.repeat(jax.nn.sigmoid(w).astype(p.dtype), p.m, axis=0)
+        costs, gz = p.run_flat(self._one, (zf, *p.scenarios(np.tile(np.arange(p.m), s))), max(2, p.shard_min // 4))
+        return self._reduce(w, costs, gz)
 
     def init(self, key, z0=None):
         """``(state, fitness)``: the starts and their exact fitness ``(S,)``. ``z0``:
@@ -412,50 +411,24 @@ class Tuner:
                           best_fitness=f[i])  # fmt: skip
         return state, f
 
-    def run(self, state: GradState, n: int, n_active=None):
-        """``n`` steps (only the first ``n_active`` change the state), then an exact
-        scoring of every start. Records per step: ``loss_min``, ``loss_mean`` (surrogate,
-        over starts); per call: the exact ``fitness`` of the starts."""
-        n_active = n if n_active is None else n_active
+    def _adam(self, w, opt, g):
+        upd, opt = jax.vmap(self.opt.update)(g, opt, w)
+        return optax.apply_updates(w, upd), opt
 
-        def do(c):
-            w, opt = c
+    def run(self, state: GradState, n: int):
+        """``n`` steps, then an exact scoring of every start. Records per step:
+        ``loss_min``, ``loss_mean`` (surrogate, over starts); per call: the exact
+        ``fitness`` of the starts."""
+        w, opt, lmin, lmean = state.w, state.opt, [], []
+        for _ in range(n):
             loss, g = self.loss_and_grad(w)
-            upd, opt = jax.vmap(self.opt.update)(g, opt, w)
-            return (optax.apply_updates(w, upd), opt), (jnp.min(loss), jnp.mean(loss))
-
-        def body(c, i):
-            return jax.lax.cond(i < n_active, do, lambda c: (c, (jnp.nan, jnp.nan)), c)
-
-        (w, opt), (lmin, lmean) = jax.lax.scan(body, (state.w, state.opt), jnp.arange(n))
+            w, opt = self._update(w, opt, g)
+            lmin.append(jnp.min(loss))
+            lmean.append(jnp.mean(loss))
         z = jax.nn.sigmoid(w)
         f = self.problem.fitness(z)
         i = jnp.argmin(f)
         better = f[i] < state.best_fitness
-        state = GradState(
-            w=w, opt=opt, step=state.step + jnp.minimum(n, n_active).astype(jnp.int32),
-            best_z=jnp.where(better, z[i], state.best_z), best_fitness=jnp.where(better, f[i], state.best_fitness),
-        )  # fmt: skip
-        return state, {"loss_min": lmin, "loss_mean": lmean, "fitness": f}
-
-
-def _flat_map(problem: Problem, fn, zf, plants, x0s):
-    """Apply ``fn`` (vmapped over a flat batch) across the problem's devices (shard_map),
-    as :meth:`Problem._run_flat` does for the exact rollouts."""
-    from jax.sharding import PartitionSpec
-
-    from .fitness import _AXIS, _mesh
-
-    b = zf.shape[0]
-    nd = len(problem.devices)
-    if nd == 1 or b < max(2, problem.shard_min // 4):
-        return fn(zf, plants, x0s)
-    bp = -(-b // nd) * nd
-    if bp != b:
-        idx = np.minimum(np.arange(bp), b - 1)
-        zf, x0s = zf[idx], x0s[idx]
-        plants = jax.tree_util.tree_map(lambda a: a[idx], plants)
-    spec = PartitionSpec(_AXIS)
-    out = jax.shard_map(fn, mesh=_mesh(tuple(problem.devices)), in_specs=(spec, spec, spec), out_specs=spec,
-                        check_vma=False)(zf, plants, x0s)  # fmt: skip
-    return jax.tree_util.tree_map(lambda v: v[:b], out) if bp != b else out
+        state = GradState(w=w, opt=opt, step=state.step + n, best_z=jnp.where(better, z[i], state.best_z),
+                          best_fitness=jnp.where(better, f[i], state.best_fitness))  # fmt: skip
+        return state, {"loss_min": jnp.asarray(lmin), "loss_mean": jnp.asarray(lmean), "fitness": f}

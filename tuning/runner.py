@@ -1,17 +1,17 @@
 """The tuning driver: :func:`tune` runs the GA, CMA-ES or the gradient tuner in jitted chunks,
 reports progress, writes results and checkpoints, and resumes bit-for-bit.
 
-Chunks. A run is a sequence of calls of one compiled program, each advancing ``chunk``
-generations (GA) or steps (gradient) inside a ``lax.scan``; the last call masks the
-steps past the end (``lax.cond``), so every call runs the same program. Between calls
-the host reports progress (``progress_fn(generation, metrics)``) and writes the
-checkpoint. No host round trip happens inside a chunk.
+Chunks. One loop drives every method (a :class:`Method`: start, chunk, best and the
+state's checkpoint arrays): a run is a sequence of chunks, each advancing ``chunk``
+generations (GA, CMA-ES) or steps (gradient). A generation is a jitted ``ask``, the
+candidates' rollouts on the device runner (:class:`ripjax.parallel.DeviceMap`, bitwise the
+same on any device count) and a jitted ``tell``. Between chunks the host reports progress
+(``progress_fn(generation, metrics)``) and writes the checkpoint.
 
-Timing. Compilation is done ahead of time (``jit(...).lower(...).compile()``) and timed
-on its own (``compile_s``; with JAX's persistent compilation cache on, a repeated run
-only loads the programs); ``compute_s`` is the time spent running the compiled
-programs (initial population included, final float64 rescoring excluded: that is
-``rescore_s``).
+Timing. ``compile_s`` is the time JAX spent tracing, lowering and compiling during the run
+(from its monitoring events; with JAX's persistent compilation cache on, a repeated run
+only loads the programs); ``compute_s`` the rest of the time spent in the tuner
+(initial population included, final float64 rescoring excluded: that is ``rescore_s``).
 
 Output directory (``out_dir``):
 
@@ -25,8 +25,8 @@ Output directory (``out_dir``):
   search space, readable by ``ripjax simulate --config`` and ``ripjax tune --space``;
 - ``checkpoint.npz``: the tuner state after the last finished chunk (population,
   fitness, PRNG key data, generation, history, counters). ``resume=True`` restores it
-  (keys through ``jax.random.wrap_key_data``) and continues with the same compiled
-  chunk: the result equals that of an uninterrupted run, bit for bit.
+  (keys through ``jax.random.wrap_key_data``) and continues with the same programs: the
+  result equals that of an uninterrupted run, bit for bit.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ import os
 import platform
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -107,89 +107,7 @@ def _json_float(x):
     return x if math.isfinite(x) else None
 
 
-# ---------------------------------------------------------------- compiled programs
-
-
-_PROGRAMS: dict = {}
-
-
-def _compiler_options() -> dict | None:
-    """On CPU ask LLVM for 512-bit vectors, as :mod:`ripjax.parallel` does (about 1.2x
-    faster rollouts on AVX-512 machines; no effect where the CPU lacks them)."""
-    return {"xla_cpu_prefer_vector_width": 512} if jax.default_backend() == "cpu" else None
-
-
-def _compile(fn, *args, key=None):
-    """AOT-compile ``fn`` for ``args``; returns (compiled, seconds).
-
-    ``key``: a hashable description of ``fn``; a program compiled before in this process
-    under the same key (and argument shapes) is reused (0 s), so that repeated runs of one
-    problem (tests, experiments) compile once. Keys hold the problem object itself, so an
-    entry cannot be mistaken for another problem's.
-    """
-    if key is not None:
-        avals = tuple((np.shape(a), str(getattr(a, "dtype", type(a)))) for a in jax.tree_util.tree_leaves(args))
-        full = (key, avals)
-        if full in _PROGRAMS:
-            return _PROGRAMS[full], 0.0
-    t = time.perf_counter()
-    c = jax.jit(fn).lower(*args).compile(compiler_options=_compiler_options())
-    dt = time.perf_counter() - t
-    if key is not None:
-        if len(_PROGRAMS) > 64:
-            _PROGRAMS.clear()
-        _PROGRAMS[full] = c
-    return c, dt
-
-
-def eval_rows(problem: Problem, cfg: ga_mod.GAConfig) -> tuple[int, int]:
-    """Batch sizes (candidates) of the GA's initial and per-generation evaluations.
-
-    Rounded up to a multiple of 8 per device (the CPU's vector width likes it). Small
-    populations (P <= 512) evaluate their P - E children padded to the initial
-    population's size, so that one traced evaluation serves the initial population,
-    every generation and the final rescoring (tracing and lowering a rollout costs about
-    0.4 s per batch shape; the padding costs E rollouts per generation).
-    """
-    q = 8 * len(problem.devices)
-    up = lambda n: -(-n // q) * q  # noqa: E731
-    if cfg.pop_size <= 512:
-        return up(cfg.pop_size), up(cfg.pop_size)
-    return up(cfg.pop_size), up(cfg.n_children)
-
-
-def _ga_programs(problem: Problem, cfg: ga_mod.GAConfig, chunk: int):
-    _, r1 = eval_rows(problem, cfg)
-    f = problem.padded_fitness(r1)
-
-    def run_chunk(state, n_active):
-        def body(s, i):
-            def do(s):
-                return ga_mod.step(s, cfg, f)
-
-            def skip(s):
-                nan = jnp.full((), jnp.nan)
-                return s, {"best": nan, "mean": nan, "best_z": jnp.full((problem.dim,), jnp.nan)}
-
-            return jax.lax.cond(i < n_active, do, skip, s)
-
-        return jax.lax.scan(body, state, jnp.arange(chunk))
-
-    return run_chunk
-
-
-def _pad_rows(z, rows: int) -> np.ndarray:
-    """``z`` (host copy) padded to ``rows`` rows by repeating its last row."""
-    z = np.asarray(z)
-    n = z.shape[0]
-    return z if n >= rows else np.concatenate([z, np.repeat(z[-1:], rows - n, axis=0)], axis=0)
-
-
 # ---------------------------------------------------------------- checkpoints
-
-
-def _save(path: Path, arrays: dict) -> None:
-    atomic_savez(path, **arrays)
 
 
 def _load_checkpoint(ckpt: Path, out_dir) -> dict:
@@ -221,29 +139,153 @@ def tuned_config(problem: Problem, best: dict) -> dict:
     return cfg
 
 
-def _state_arrays(method: str, state) -> dict:
-    if method == "ga":
-        return {"population": np.asarray(state.population), "fitness": np.asarray(state.fitness),
-                "key_data": np.asarray(jax.random.key_data(state.key)), "generation": np.asarray(state.generation)}  # fmt: skip
-    leaves = jax.tree_util.tree_leaves(state.opt)
-    out = {"w": np.asarray(state.w), "step": np.asarray(state.step), "best_z": np.asarray(state.best_z),
-           "best_fitness": np.asarray(state.best_fitness)}  # fmt: skip
-    out.update({f"opt_{i}": np.asarray(v) for i, v in enumerate(leaves)})
-    return out
+# ---------------------------------------------------------------- the methods
 
 
-def _restore_state(method: str, data, template):
-    if method == "ga":
-        key = jax.random.wrap_key_data(jnp.asarray(data["key_data"]))
-        return ga_mod.GAState(population=jnp.asarray(data["population"]), fitness=jnp.asarray(data["fitness"]),
-                              key=key, generation=jnp.asarray(data["generation"]))  # fmt: skip
-    leaves, treedef = jax.tree_util.tree_flatten(template.opt)
-    opt = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(data[f"opt_{i}"]) for i in range(len(leaves))])
-    return GradState(w=jnp.asarray(data["w"]), opt=opt, step=jnp.asarray(data["step"]),
-                     best_z=jnp.asarray(data["best_z"]), best_fitness=jnp.asarray(data["best_fitness"]))  # fmt: skip
+class Method(NamedTuple):
+    """A tuner as :func:`tune`'s chunk loop drives it (host calls; the rollouts of each go
+    through the problem's device runner).
+
+    ``start() -> (state, history, rollouts, computed)``: the fresh state and the history of
+    generation 0; ``chunk(state, n) -> (state, steps, ends, rollouts, computed)``: ``n``
+    generations or steps, ``steps`` the per-step and ``ends`` the per-chunk history entries;
+    ``arrays(state)`` / ``restore(data)``: the state to and from checkpoint arrays;
+    ``done(state)``: generations or steps completed; ``best(state) -> (z, fitness)``."""
+
+    start: Callable
+    chunk: Callable
+    arrays: Callable
+    restore: Callable
+    done: Callable
+    best: Callable
+
+
+def _records(recs: list[dict]) -> dict:
+    return {k: [np.asarray(r[k]) for r in recs] for k in (recs[0] if recs else {})}
+
+
+def _ga(problem: Problem, cfg: ga_mod.GAConfig, key, z0) -> Method:
+    m, dim = problem.m, problem.dim
+    ask = jax.jit(lambda s: ga_mod.ask(s, cfg))
+    tell = jax.jit(lambda s, c, f, k: (lambda n: (n, ga_mod.record(n)))(ga_mod.tell(s, c, f, k)))
+
+    def start():
+        if z0 is not None and np.shape(z0) != (cfg.pop_size, dim):
+            raise TuneError(f"initial_population must have shape ({cfg.pop_size}, {dim}), got {np.shape(z0)}")
+        s = ga_mod.init(key, cfg, dim, problem.fitness, z0)
+        return s, _records([ga_mod.record(s)]), cfg.pop_size * m, problem.computed(cfg.pop_size)
+
+    def chunk(s, n):
+        recs = []
+        for _ in range(n):
+            children, k = ask(s)
+            s, r = tell(s, children, problem.fitness(children), k)
+            recs.append(r)
+        return s, _records(recs), {}, n * cfg.n_children * m, n * problem.computed(cfg.n_children)
+
+    def arrays(s):
+        return {"population": np.asarray(s.population), "fitness": np.asarray(s.fitness),
+                "key_data": np.asarray(jax.random.key_data(s.key)), "generation": np.asarray(s.generation)}  # fmt: skip
+
+    def restore(d):
+        if not (np.shape(d["population"]) == (cfg.pop_size, dim) and np.shape(d["fitness"]) == (cfg.pop_size,)
+                and np.shape(d["generation"]) == () and 0 <= int(d["generation"]) <= cfg.generations):  # fmt: skip
+            raise TuneError("not this run's population")
+        return ga_mod.GAState(population=jnp.asarray(d["population"]), fitness=jnp.asarray(d["fitness"]),
+                              key=jax.random.wrap_key_data(jnp.asarray(d["key_data"])),
+                              generation=jnp.asarray(d["generation"]))  # fmt: skip
+
+    def best(s):
+        i = int(np.argmin(np.asarray(s.fitness)))
+        return np.asarray(s.population)[i], float(np.asarray(s.fitness)[i])
+
+    return Method(start, chunk, arrays, restore, lambda s: int(s.generation), best)
+
+
+def _cmaes(problem: Problem, cfg: cma_mod.CMAESConfig, key) -> Method:
+    m = problem.m
+    ask = jax.jit(lambda s: cma_mod.ask(s, cfg))
+    tell = jax.jit(lambda s, z, f, pend: cma_mod.tell(s, cfg, z, f, pend))
+    template = cma_mod.init(key, cfg, problem.dim)
+
+    def start():
+        f0 = problem.fitness(template.best_z[None])[0]
+        return (template._replace(best_fitness=jnp.asarray(f0)), {"best": [f0], "mean": [f0]}, m,
+                problem.computed(1))  # fmt: skip
+
+    def chunk(s, n):
+        recs = []
+        for _ in range(n):
+            z, pend = ask(s)
+            s, r = tell(s, z, problem.fitness(z), pend)
+            recs.append({"best": r["best"], "mean": r["mean"]})
+        return s, _records(recs), {}, n * cfg.pop_size * m, n * problem.computed(cfg.pop_size)
+
+    def arrays(s):
+        return {**{f"es_{i}": np.asarray(v) for i, v in enumerate(jax.tree_util.tree_leaves(s.es))},
+                "key_data": np.asarray(jax.random.key_data(s.key)), "generation": np.asarray(s.generation),
+                "best_z": np.asarray(s.best_z), "best_fitness": np.asarray(s.best_fitness)}  # fmt: skip
+
+    def restore(d):
+        leaves, treedef = jax.tree_util.tree_flatten(template.es)
+        es = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(d[f"es_{i}"]) for i in range(len(leaves))])
+        return cma_mod.CMAState(es=es, key=jax.random.wrap_key_data(jnp.asarray(d["key_data"])),
+                                generation=jnp.asarray(d["generation"]), best_z=jnp.asarray(d["best_z"]),
+                                best_fitness=jnp.asarray(d["best_fitness"]))  # fmt: skip
+
+    return Method(start, chunk, arrays, restore, lambda s: int(s.generation),
+                  lambda s: (np.asarray(s.best_z), float(s.best_fitness)))  # fmt: skip
+
+
+def _grad(problem: Problem, cfg: GradConfig, key, z0) -> Method:
+    tuner, s_m = Tuner(problem, cfg), cfg.starts * problem.m
+    opt_def = jax.tree_util.tree_structure(jax.vmap(tuner.opt.init)(jnp.zeros((cfg.starts, problem.dim))))
+
+    def start():
+        if z0 is not None and np.shape(z0) != (cfg.starts, problem.dim):
+            raise TuneError(f"initial_population must have shape (starts = {cfg.starts}, {problem.dim}), "
+                            f"got {np.shape(z0)}")  # fmt: skip
+        s, f0 = tuner.init(jax.random.fold_in(key, 1), z0)
+        hist = {"best": [s.best_fitness], "mean": [np.mean(np.asarray(f0))], "loss_min": [], "loss_mean": [], "steps": [0]}
+        return s, hist, s_m, s_m
+
+    def chunk(s, n):
+        s, rec = tuner.run(s, n)
+        ends = {"best": s.best_fitness, "mean": np.mean(np.asarray(rec["fitness"])), "steps": int(s.step)}
+        return s, {k: list(np.asarray(rec[k])) for k in ("loss_min", "loss_mean")}, ends, n * s_m + s_m, n * s_m + s_m
+
+    def arrays(s):
+        return {"w": np.asarray(s.w), "step": np.asarray(s.step), "best_z": np.asarray(s.best_z),
+                "best_fitness": np.asarray(s.best_fitness),
+                **{f"opt_{i}": np.asarray(v) for i, v in enumerate(jax.tree_util.tree_leaves(s.opt))}}  # fmt: skip
+
+    def restore(d):
+        opt = jax.tree_util.tree_unflatten(opt_def, [jnp.asarray(d[f"opt_{i}"]) for i in range(opt_def.num_leaves)])
+        return GradState(w=jnp.asarray(d["w"]), opt=opt, step=jnp.asarray(d["step"]),
+                         best_z=jnp.asarray(d["best_z"]), best_fitness=jnp.asarray(d["best_fitness"]))  # fmt: skip
+
+    return Method(start, chunk, arrays, restore, lambda s: int(s.step),
+                  lambda s: (np.asarray(s.best_z), float(s.best_fitness)))  # fmt: skip
 
 
 # ---------------------------------------------------------------- the driver
+
+
+_COMPILE: list = []
+
+
+def _compile_seconds() -> float:
+    """Seconds JAX has spent tracing, lowering and compiling in this process (so far)."""
+    if not _COMPILE:
+        _COMPILE.append(0.0)
+
+        def listen(event, secs, **kw):
+            if event in ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                         "/jax/core/compile/backend_compile_duration"):  # fmt: skip
+                _COMPILE[0] += secs
+
+        jax.monitoring.register_event_duration_secs_listener(listen)
+    return _COMPILE[0]
 
 
 def tune(
@@ -261,7 +303,7 @@ def tune(
     initial_population=None,
     extra: dict | None = None,
 ) -> dict:
-    """Tune ``problem`` with the GA (``method="ga"``) or the gradient tuner (``"grad"``).
+    """Tune ``problem`` with the GA (``method="ga"``), CMA-ES (``"cmaes"``) or the gradient tuner (``"grad"``).
 
     ``seed`` seeds everything random (initial population / starts, the GA's operators);
     ``chunk``: generations (GA) or steps (gradient) per jitted call (default: about ten
@@ -305,171 +347,56 @@ def tune(
         if "fingerprint" not in data or str(data["fingerprint"]) != fp:
             raise TuneError(f"resume: the checkpoint in {str(out_dir)!r} was made with other settings "
                             "(problem, method, GA/gradient settings, seed or chunk differ)")  # fmt: skip
-        need = {"ga": ("population", "fitness", "key_data", "generation", "hist_best", "hist_mean", "hist_best_z"),
-                "cmaes": ("key_data", "generation", "best_z", "best_fitness"),
-                "grad": ("w", "step", "best_z", "best_fitness", "hist_best", "hist_steps")}[method]
-        need += ("rollouts", "compute_s", "compile_s", "computed")
-        missing = [k for k in need if k not in data]
-        if missing:
-            raise TuneError(f"resume: {str(ckpt)!r} is incomplete (no {missing[0]!r}); start a new run")
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_text(out / "run.json", json.dumps({**settings, "fingerprint": fp}, indent=2, default=str))
         atomic_write_text(out / "space.toml", space_to_toml(problem.space))
 
     key = jax.random.key(seed)
-    compile_s = 0.0
-    compute_s = 0.0
-    m = problem.m
-    if method == "ga":
-        chunk_fn = _ga_programs(problem, ga, chunk)
-        per_gen = ga.n_children * m
-        rows0, rows1 = eval_rows(problem, ga)
-        detail_rows = rows0
-        if resume:
-            ok = (np.shape(data["population"]) == (ga.pop_size, problem.dim) and np.shape(data["fitness"]) == (ga.pop_size,)
-                  and np.shape(data["generation"]) == () and 0 <= int(data["generation"]) <= total)  # fmt: skip
-            if not ok:
-                raise TuneError(f"resume: {str(ckpt)!r} does not hold this run's population; start a new run")
-            state = _restore_state("ga", data, None)
-            hist = {k: list(np.asarray(data[f"hist_{k}"])) for k in ("best", "mean")}
-            hist_z = list(np.asarray(data["hist_best_z"]))
-            rollouts, compute_s, compile_prev = int(data["rollouts"]), float(data["compute_s"]), float(data["compile_s"])
-            computed = int(data["computed"])
-        c_eval, dt = _compile(problem.evaluate, np.zeros((rows0, problem.dim), np.float64), key=("eval", problem))
-        compile_s += dt
-        if not resume:
-            # ga.init, with the evaluation through the shared compiled batch program
-            def draw(k):
-                k, k0 = jax.random.split(k)
-                return k, jax.random.uniform(k0, (ga.pop_size, problem.dim), jnp.float64)
-
-            c_draw, dt = _compile(draw, key, key=("draw", ga.pop_size, problem.dim))
-            compile_s += dt
-            t = time.perf_counter()
-            key, pop0 = c_draw(key)
-            if initial_population is not None:
-                pop0 = np.clip(np.asarray(initial_population, np.float64), 0.0, 1.0)
-                if pop0.shape != (ga.pop_size, problem.dim):
-                    raise TuneError(f"initial_population must have shape ({ga.pop_size}, {problem.dim}), got {pop0.shape}")
-            _, fit0 = c_eval(_pad_rows(pop0, rows0))
-            fit0 = np.asarray(fit0)[: ga.pop_size]
-            state = ga_mod.GAState(population=pop0, fitness=jnp.asarray(fit0), key=key,
-                                   generation=jnp.asarray(np.int32(0)))  # fmt: skip
-            compute_s += time.perf_counter() - t
-            i = int(np.argmin(fit0))
-            hist = {"best": [float(fit0[i])], "mean": [float(np.mean(fit0))]}
-            hist_z = [np.asarray(pop0)[i]]
-            rollouts, compile_prev = ga.pop_size * m, 0.0
-            computed = rows0 * m
-        gen = int(state.generation)
-        if gen < total:
-            c_chunk, dt = _compile(chunk_fn, state, np.int32(0), key=("ga_chunk", problem, ga, chunk))
-            compile_s += dt
-        _report(progress_fn, gen, hist["best"][-1], hist["mean"][-1], rollouts, t_start)
-        while gen < total:
-            n_act = min(chunk, total - gen)
-            t = time.perf_counter()
-            state, rec = c_chunk(state, np.int32(n_act))
-            rec = jax.block_until_ready(rec)
-            compute_s += time.perf_counter() - t
-            hist["best"] += [float(v) for v in np.asarray(rec["best"])[:n_act]]
-            hist["mean"] += [float(v) for v in np.asarray(rec["mean"])[:n_act]]
-            hist_z += list(np.asarray(rec["best_z"])[:n_act])
-            gen += n_act
-            rollouts += n_act * per_gen
-            computed += n_act * rows1 * m
-            if ckpt is not None:
-                _save(ckpt, {**_state_arrays("ga", state), "computed": np.array(computed), "hist_best": np.array(hist["best"]),
-                             "hist_mean": np.array(hist["mean"]), "hist_best_z": np.array(hist_z),
-                             "rollouts": np.array(rollouts), "compute_s": np.array(compute_s),
-                             "compile_s": np.array(compile_prev + compile_s), "fingerprint": np.array(fp)})  # fmt: skip
-            _report(progress_fn, gen, hist["best"][-1], hist["mean"][-1], rollouts, t_start)
-        fit = np.asarray(state.fitness)
-        i = int(np.argmin(fit))
-        best_z, best_f = np.asarray(state.population)[i], float(fit[i])
-        history = {"best": hist["best"], "mean": hist["mean"]}
-        done = gen
-    elif method == "cmaes":
-        if initial_population is not None:
-            raise TuneError("initial_population is for the GA and the gradient tuner; CMA-ES starts from "
-                            "CMAESConfig.mean_init")  # fmt: skip
-        out_c = _cmaes_loop(problem, cmaes, chunk, key, data if resume else None, ckpt, fp, progress_fn, t_start)
-        best_z, best_f, history, done, rollouts, computed, compute_s, compile_s, compile_prev, detail_rows, c_eval = out_c
-        rows0 = detail_rows
+    z0 = None if initial_population is None else np.clip(np.asarray(initial_population, np.float64), 0.0, 1.0)
+    if method == "cmaes" and z0 is not None:
+        raise TuneError("initial_population is for the GA and the gradient tuner; CMA-ES starts from "
+                        "CMAESConfig.mean_init")  # fmt: skip
+    meth = {"ga": lambda: _ga(problem, ga, key, z0), "cmaes": lambda: _cmaes(problem, cmaes, key),
+            "grad": lambda: _grad(problem, grad, key, z0)}[method]()  # fmt: skip
+    c0, t = _compile_seconds(), time.perf_counter()
+    if resume:
+        try:
+            state = meth.restore(data)
+            hist = {k[5:]: list(np.asarray(v)) for k, v in data.items() if k.startswith("hist_")}
+            hist["best"][-1], hist["mean"][-1]  # noqa: B018 (present and not empty)
+            rollouts, computed = int(data["rollouts"]), int(data["computed"])
+            compute_prev, compile_prev = float(data["compute_s"]), float(data["compile_s"])
+        except (KeyError, IndexError, TuneError, ValueError, TypeError) as e:
+            raise TuneError(f"resume: {str(ckpt)!r} is incomplete or not this run's ({type(e).__name__}: {e}); "
+                            "start a new run") from None  # fmt: skip
     else:
-        tuner = Tuner(problem, grad)
-        detail_rows = grad.starts
-        k_init = jax.random.fold_in(key, 1)
-        if initial_population is None:
-            c_init0, dt = _compile(tuner.init, k_init, key=("grad_init", problem, grad))
-            c_init = c_init0
-        else:
-            z0 = np.asarray(initial_population, np.float64)
-            if z0.shape != (grad.starts, problem.dim):
-                raise TuneError(f"initial_population must have shape (starts = {grad.starts}, {problem.dim}), "
-                                f"got {z0.shape}")  # fmt: skip
-            c_init0, dt = _compile(tuner.init, k_init, z0, key=("grad_init_z0", problem, grad))
+        state, hist, rollouts, computed = meth.start()
+        compute_prev = compile_prev = 0.0
+    compile_s = _compile_seconds() - c0
+    compute_s = compute_prev + time.perf_counter() - t - compile_s
+    done = meth.done(state)
+    _report(progress_fn, done, hist["best"][-1], hist["mean"][-1], rollouts, t_start)
+    while done < total:
+        n_act = min(chunk, total - done)
+        c0, t = _compile_seconds(), time.perf_counter()
+        state, steps, ends, n_roll, n_comp = meth.chunk(state, n_act)
+        jax.block_until_ready(state)
+        c1 = _compile_seconds() - c0
+        compile_s, compute_s = compile_s + c1, compute_s + time.perf_counter() - t - c1
+        for k, v in (*steps.items(), *((k, [v]) for k, v in ends.items())):
+            hist[k] = hist.get(k, []) + list(v)
+        done, rollouts, computed = done + n_act, rollouts + n_roll, computed + n_comp
+        if ckpt is not None:
+            atomic_savez(ckpt, **meth.arrays(state), **{f"hist_{k}": np.array(v) for k, v in hist.items()},
+                         rollouts=np.array(rollouts), computed=np.array(computed), compute_s=np.array(compute_s),
+                         compile_s=np.array(compile_prev + compile_s), fingerprint=np.array(fp))  # fmt: skip
+        _report(progress_fn, done, hist["best"][-1], hist["mean"][-1], rollouts, t_start)
+    best_z, best_f = meth.best(state)
+    history = {k: v for k, v in hist.items() if k != "best_z"}
 
-            def c_init(k):
-                return c_init0(k, z0)
-        compile_s += dt
-        per_chunk_exact = grad.starts * m
-        if resume:
-            template, _ = jax.block_until_ready(c_init(k_init))
-            state = _restore_state("grad", data, template)
-            hist = {k: list(np.asarray(data[f"hist_{k}"])) for k in ("best", "mean", "loss_min", "loss_mean")}
-            hist_steps = list(np.asarray(data["hist_steps"]))
-            rollouts, compute_s, compile_prev = int(data["rollouts"]), float(data["compute_s"]), float(data["compile_s"])
-            computed = int(data["computed"])
-        else:
-            t = time.perf_counter()
-            state, f0 = jax.block_until_ready(c_init(k_init))
-            compute_s += time.perf_counter() - t
-            hist = {"best": [float(state.best_fitness)], "mean": [float(np.mean(f0))], "loss_min": [], "loss_mean": []}
-            hist_steps = [0]
-            rollouts, compile_prev = per_chunk_exact, 0.0
-            computed = rollouts
-        step = int(state.step)
-
-        def run_chunk(s, n_active):
-            return tuner.run(s, chunk, n_active)
-
-        if step < total:
-            c_chunk, dt = _compile(run_chunk, state, np.int32(0), key=("grad_chunk", problem, grad, chunk))
-            compile_s += dt
-        _report(progress_fn, step, hist["best"][-1], hist["mean"][-1], rollouts, t_start)
-        while step < total:
-            n_act = min(chunk, total - step)
-            t = time.perf_counter()
-            state, rec = c_chunk(state, np.int32(n_act))
-            rec = jax.block_until_ready(rec)
-            compute_s += time.perf_counter() - t
-            step += n_act
-            rollouts += n_act * grad.starts * m + per_chunk_exact
-            computed = rollouts
-            hist["best"].append(float(state.best_fitness))
-            hist["mean"].append(float(np.mean(np.asarray(rec["fitness"]))))
-            hist["loss_min"] += [float(v) for v in np.asarray(rec["loss_min"])[:n_act]]
-            hist["loss_mean"] += [float(v) for v in np.asarray(rec["loss_mean"])[:n_act]]
-            hist_steps.append(step)
-            if ckpt is not None:
-                _save(ckpt, {**_state_arrays("grad", state), "computed": np.array(computed), **{f"hist_{k}": np.array(v) for k, v in hist.items()},
-                             "hist_steps": np.array(hist_steps), "rollouts": np.array(rollouts),
-                             "compute_s": np.array(compute_s), "compile_s": np.array(compile_prev + compile_s),
-                             "fingerprint": np.array(fp)})  # fmt: skip
-            _report(progress_fn, step, hist["best"][-1], hist["mean"][-1], rollouts, t_start)
-        best_z, best_f = np.asarray(state.best_z), float(state.best_fitness)
-        history = {**hist, "steps": hist_steps}
-        done = step
-
-    compute_prev = float(data["compute_s"]) if resume else 0.0
     t = time.perf_counter()
-    if method in ("ga", "cmaes") and problem.dtype == jnp.float64:  # the compiled batch program is already exact
-        met, fit = c_eval(_pad_rows(best_z[None], rows0))
-        det = problem.summarize(best_z[None], met, fit)
-    else:
-        det = problem.details(best_z[None], rows=detail_rows)
+    det = problem.details(best_z[None])
     rescore_s = time.perf_counter() - t
     rc = problem.rollout_cfg
     result = {
@@ -488,9 +415,9 @@ def tune(
         "rollouts": int(rollouts),
         "rollouts_computed": int(computed),
         "rollout_steps": int(rollouts) * rc.n_steps,
-        "scenarios": m,
+        "scenarios": problem.m,
         "timing": {
-            "compile_s": compile_s + (compile_prev if resume else 0.0),
+            "compile_s": compile_s + compile_prev,
             "compile_s_this_process": compile_s,
             "compute_s": compute_s,
             "compute_s_this_process": compute_s - compute_prev,
@@ -516,77 +443,3 @@ def tune(
 def _report(progress_fn, gen, best, mean, rollouts, t_start):
     if progress_fn is not None:
         progress_fn(gen, {"best": best, "mean": mean, "rollouts": rollouts, "elapsed_s": time.perf_counter() - t_start})
-
-
-
-
-# ---------------------------------------------------------------- CMA-ES
-
-
-def _cmaes_loop(problem: Problem, cfg: cma_mod.CMAESConfig, chunk: int, key, data, ckpt, fp, progress_fn, t_start):
-    """The CMA-ES run of :func:`tune`: generation 0 is the initial mean's fitness, then
-    ``generations`` of ``pop_size`` candidates in jitted chunks, checkpointed after each
-    (evosax's state leaves, the key data, ripjax's best so far and the history)."""
-    q = 8 * len(problem.devices)
-    rows = -(-cfg.pop_size // q) * q
-    f = problem.padded_fitness(rows)
-    m, total = problem.m, cfg.generations
-    compile_s = 0.0
-    c_eval, dt = _compile(problem.evaluate, np.zeros((rows, problem.dim), np.float64), key=("eval", problem))
-    compile_s += dt
-    template = cma_mod.init(key, cfg, problem.dim)
-    if data is not None:
-        leaves, treedef = jax.tree_util.tree_flatten(template.es)
-        es = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(data[f"es_{i}"]) for i in range(len(leaves))])
-        state = cma_mod.CMAState(es=es, key=jax.random.wrap_key_data(jnp.asarray(data["key_data"])),
-                                 generation=jnp.asarray(data["generation"]), best_z=jnp.asarray(data["best_z"]),
-                                 best_fitness=jnp.asarray(data["best_fitness"]))  # fmt: skip
-        hist = {k: list(np.asarray(data[f"hist_{k}"])) for k in ("best", "mean")}
-        rollouts, compute_s, compile_prev = int(data["rollouts"]), float(data["compute_s"]), float(data["compile_s"])
-        computed = int(data["computed"])
-    else:
-        t = time.perf_counter()
-        _, fit0 = c_eval(_pad_rows(np.asarray(template.best_z)[None], rows))
-        f0 = float(np.asarray(fit0)[0])
-        compute_s = time.perf_counter() - t
-        state = template._replace(best_fitness=jnp.asarray(f0))
-        hist = {"best": [f0], "mean": [f0]}
-        rollouts, computed, compile_prev = m, rows * m, 0.0
-
-    def run_chunk(state, n_active):
-        def body(s, i):
-            def skip(s):
-                nan = jnp.full((), jnp.nan)
-                return s, {"best": nan, "mean": nan, "best_z": jnp.full((problem.dim,), jnp.nan)}
-
-            return jax.lax.cond(i < n_active, lambda s: cma_mod.step(s, cfg, f), skip, s)
-
-        return jax.lax.scan(body, state, jnp.arange(chunk))
-
-    gen = int(state.generation)
-    if gen < total:
-        c_chunk, dt = _compile(run_chunk, state, np.int32(0), key=("cmaes_chunk", problem, cfg, chunk))
-        compile_s += dt
-    _report(progress_fn, gen, hist["best"][-1], hist["mean"][-1], rollouts, t_start)
-    while gen < total:
-        n_act = min(chunk, total - gen)
-        t = time.perf_counter()
-        state, rec = c_chunk(state, np.int32(n_act))
-        rec = jax.block_until_ready(rec)
-        compute_s += time.perf_counter() - t
-        hist["best"] += [float(v) for v in np.asarray(rec["best"])[:n_act]]
-        hist["mean"] += [float(v) for v in np.asarray(rec["mean"])[:n_act]]
-        gen += n_act
-        rollouts += n_act * cfg.pop_size * m
-        computed += n_act * rows * m
-        if ckpt is not None:
-            leaves = jax.tree_util.tree_leaves(state.es)
-            _save(ckpt, {**{f"es_{i}": np.asarray(v) for i, v in enumerate(leaves)},
-                         "key_data": np.asarray(jax.random.key_data(state.key)), "generation": np.asarray(state.generation),
-                         "best_z": np.asarray(state.best_z), "best_fitness": np.asarray(state.best_fitness),
-                         "hist_best": np.array(hist["best"]), "hist_mean": np.array(hist["mean"]),
-                         "computed": np.array(computed), "rollouts": np.array(rollouts), "compute_s": np.array(compute_s),
-                         "compile_s": np.array(compile_prev + compile_s), "fingerprint": np.array(fp)})  # fmt: skip
-        _report(progress_fn, gen, hist["best"][-1], hist["mean"][-1], rollouts, t_start)
-    best_z, best_f = np.asarray(state.best_z), float(state.best_fitness)
-    return best_z, best_f, hist, gen, rollouts, computed, compute_s, compile_s, compile_prev, rows, c_eval

@@ -19,6 +19,7 @@ import numpy as np
 from ..closed_loop import ClosedLoop
 from ..distributions import DistSpec
 from ..params import PlantParams
+from ..parallel import device_map
 from .runner import ALIGN, _one_sample, _setup
 
 __all__ = ["replay_samples", "ROLES", "save_best_median_worst"]
@@ -68,11 +69,9 @@ def replay_samples(
     spec, cfg, with_sensor, bsens, gains = _setup(closed_loop, model, dist, duration, dt, jdtype, save_every)
     key_data = jax.random.key_data(jax.random.key(int(seed)))
     args = (gains, jnp.asarray(bsens), key_data)
-    n_pad = -(-len(idx) // ALIGN) * ALIGN
-    ix = np.asarray(idx + [idx[-1]] * (n_pad - len(idx)), np.int64).reshape(-1, ALIGN)
-    program = _compile_lanes(cfg, closed_loop.controller, spec, jdtype, with_sensor, ix[0], args)
-    host = [jax.device_get(program(row, *args)) for row in ix]
-    o = jax.tree_util.tree_map(lambda *v: np.concatenate(v), *host)
+    one = _one_sample(cfg, closed_loop.controller, spec, jdtype, with_sensor)
+    o = device_map(one, np.asarray(idx, np.int64), args, devices=jax.local_devices()[:1], block=ALIGN, lanes=ALIGN,
+                   key=("replay", cfg, closed_loop.controller, spec, str(jdtype), with_sensor))  # fmt: skip
     vals, ok, plant, res = o["values"], o["accepted"], o["plant"], o["result"]
     out = []
     for j, i in enumerate(idx):
@@ -85,29 +84,6 @@ def replay_samples(
             "result": jax.tree_util.tree_map(lambda v, j=j: v[j], res),
         })  # fmt: skip
     return out
-
-
-_COMPILED: dict = {}
-
-
-def _compile_lanes(cfg, controller, spec, dtype, with_sensor, ix, args):
-    """The sweep's per-sample program (:func:`ripjax.sweep.runner._one_sample`) over
-    :data:`ALIGN` lanes of arbitrary indices, compiled as the sweep compiles (cached)."""
-    leaves = jax.tree_util.tree_leaves(args[0])
-    key = (cfg, controller, spec, str(dtype), with_sensor, jax.tree_util.tree_structure(args[0]),
-           tuple((np.shape(v), jnp.asarray(v).dtype) for v in leaves))  # fmt: skip
-    if key not in _COMPILED:
-        one = _one_sample(cfg, controller, spec, dtype, with_sensor)
-
-        def lanes(ix, gains, bsens, key_data):
-            k = jax.random.wrap_key_data(key_data)
-            return jax.vmap(lambda i: one(i, gains, bsens, k))(ix)
-
-        opts = {"xla_cpu_prefer_vector_width": 512} if jax.devices()[0].platform == "cpu" else None  # as the sweep
-        if len(_COMPILED) > 16:
-            _COMPILED.clear()
-        _COMPILED[key] = jax.jit(lanes).lower(ix, *args).compile(compiler_options=opts)
-    return _COMPILED[key]
 
 
 def save_best_median_worst(

@@ -7,20 +7,12 @@ and checks the plant, simulates the closed loop (:func:`ripjax.engine.simulate`)
 returns the sampled values and metrics. Nothing in a chunk depends on the chunk's size or
 position, so neither does any sample.
 
-Devices. The chunk is split over the local devices, in the order of a 1-D mesh
-(:func:`ripjax.parallel.device_mesh`): device ``d`` simulates indices
-``start + d P + [0, P)`` in ``lax.map`` blocks of at most ``block`` (4096; a block's
-working set stays in the core's cache). On a CPU host, one XLA device per core
+Devices. The chunk runs on the local devices through :class:`ripjax.parallel.DeviceMap`:
+device ``d`` simulates indices ``start + d P + [0, P)`` in ``lax.map`` blocks of at most
+``block`` (4096), every device the same single-device program, so that a sample's result is
+bitwise the same on 1, 2 or 4 devices (see there). On a CPU host, one XLA device per core
 (:func:`ripjax.parallel.set_host_device_count`, before JAX starts) keeps every core busy.
-Every device runs **the same single-device program**, compiled for each device from one
-trace (and cached in the process) and called from one host thread per device, so that
-the devices run concurrently. It is deliberately not
-an SPMD program (``shard_map``, or ``jit`` with a ``NamedSharding``, or ``pmap``): XLA
-compiles a multi-device module through a different pipeline than a one-device module,
-and the two round differently (measured: 1-ulp differences in float64 integrals, and,
-through the encoders' quantization, up to 0.2 % in float32 metrics). One program for all
-device counts makes a sample's result bitwise the same on 1, 2 or 4 devices. ``P`` is a
-multiple of 64 (whole SIMD vectors).
+``P`` is a multiple of 64 (whole SIMD vectors).
 
 Processes. With :func:`jax.distributed.initialize` run first, process ``q`` of ``Q``
 simulates chunks ``q, q + Q, q + 2Q, ...`` on its own devices; after each round the
@@ -41,18 +33,17 @@ from __future__ import annotations
 import json
 import resource
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import SingleDeviceSharding
 
 from ..closed_loop import ClosedLoop, parse_name
 from ..distributions import Choice, DistSpec, ResolvedSpec, Uniform
-from ..parallel import device_mesh
+from ..batch import cast_floats
+from ..parallel import DeviceMap, device_mesh, plan
 from ..params import PlantParams
 from ..engine import Metrics, simulate
 from ..sensors import Sensor
@@ -85,21 +76,10 @@ def _ceil(a: int, b: int) -> int:
 
 def plan_chunks(n: int, chunk: int, n_dev: int, block: int = BLOCK) -> tuple[int, int, int]:
     """``(chunk_len, per_device, blocks_per_device)`` for ``n`` samples, a requested chunk
-    size and ``n_dev`` devices: ``per_device`` = the chunk's share, rounded up to a multiple
-    of :data:`ALIGN` and split into equal blocks of at most ``block`` (rounded up to a
-    multiple of :data:`ALIGN`)."""
-    per = _ceil(max(1, min(chunk, n)), n_dev)
-    n_blk = _ceil(per, max(ALIGN, _ceil(block, ALIGN) * ALIGN))
-    blk = _ceil(_ceil(per, n_blk), ALIGN) * ALIGN
-    return blk * n_blk * n_dev, blk * n_blk, n_blk
-
-
-def _cast_floats(tree, dtype):
-    def c(v):
-        a = jnp.asarray(v)
-        return a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
-
-    return jax.tree_util.tree_map(c, tree)
+    size and ``n_dev`` devices: :func:`ripjax.parallel.plan` of the chunk in whole
+    :data:`ALIGN`-sample vectors."""
+    per, n_blk = plan(min(chunk, n), n_dev, block, ALIGN)
+    return per * n_dev, per, n_blk
 
 
 def _sample_setup(spec: ResolvedSpec, dtype, with_sensor: bool):
@@ -145,13 +125,14 @@ def _sample_setup(spec: ResolvedSpec, dtype, with_sensor: bool):
 
 
 def _one_sample(cfg, controller, spec: ResolvedSpec, dtype, with_sensor: bool):
-    """``one(idx, gains, base_sensor, key) -> outputs`` of the sample with global index ``idx``
-    (with ``cfg.save_every`` set, also its simulated ``plant`` and its ``result``, the
+    """``one(idx, (gains, base_sensor, key_data)) -> outputs`` of the sample with global index
+    ``idx`` (with ``cfg.save_every`` set, also its simulated ``plant`` and its ``result``, the
     whole :class:`~ripjax.engine.RolloutResult`)."""
     setup = _sample_setup(spec, dtype, with_sensor)
 
-    def one(idx, gains, bsens, key):
-        vals, ok, code, (plant, x0, k, sensor, disturbance) = setup(idx, bsens, key)
+    def one(idx, shared):
+        gains, bsens, key_data = shared
+        vals, ok, code, (plant, x0, k, sensor, disturbance) = setup(idx, bsens, jax.random.wrap_key_data(key_data))
         res = simulate(cfg, controller, plant, gains, x0, k, sensor, disturbance)
         out = {"values": vals, "accepted": ok, "code": code, "metrics": res.metrics._asdict()}
         if cfg.save_every is not None:
@@ -159,41 +140,6 @@ def _one_sample(cfg, controller, spec: ResolvedSpec, dtype, with_sensor: bool):
         return out
 
     return one
-
-
-def _device_program(one, per_dev: int, n_blk: int):
-    """The one-device chunk program ``(first, gains, base_sensor, key_data) -> outputs`` for
-    the ``per_dev`` samples ``first + [0, per_dev)``, simulated in ``n_blk`` blocks
-    (outputs shaped ``(n_blk, per_dev / n_blk)``)."""
-    blk = per_dev // n_blk
-
-    def program(first, gains, bsens, key_data):
-        key = jax.random.wrap_key_data(key_data)
-        idx = first + jnp.arange(per_dev, dtype=first.dtype).reshape(n_blk, blk)
-        return jax.lax.map(lambda ix: jax.vmap(lambda i: one(i, gains, bsens, key))(ix), idx)
-
-    return program
-
-
-_COMPILED: dict = {}
-
-
-def _compile(cfg, controller, spec, dtype, with_sensor, per_dev, n_blk, devs, sig, dev_args):
-    """The chunk program compiled for every device in ``devs`` (cached per process: a
-    second sweep with the same static setup, e.g. other gains or another seed, reuses it)."""
-    key = (cfg, controller, spec, str(dtype), with_sensor, per_dev, n_blk, devs, sig)
-    if key in _COMPILED:
-        return _COMPILED[key]
-    program = _device_program(_one_sample(cfg, controller, spec, dtype, with_sensor), per_dev, n_blk)
-    opts = {"xla_cpu_prefer_vector_width": 512} if devs[0].platform == "cpu" else None
-    out = []
-    for d, a in zip(devs, dev_args):  # the same trace, compiled for each device
-        sh = SingleDeviceSharding(d)
-        out.append(jax.jit(program, in_shardings=sh, out_shardings=sh).lower(np.int64(0), *a).compile(compiler_options=opts))
-    if len(_COMPILED) > 16:
-        _COMPILED.clear()
-    _COMPILED[key] = out
-    return out
 
 
 def _rows(out, spec: ResolvedSpec, first: int, valid: int) -> dict[str, np.ndarray]:
@@ -233,7 +179,7 @@ def _setup(closed_loop: ClosedLoop, model: PlantParams, dist: DistSpec | None, d
         bsens = np.array([ns[0], ns[1], float(np.asarray(closed_loop.sensor.counts_per_rev))])
     else:
         bsens = np.zeros(3)
-    return spec, cfg, with_sensor, bsens, _cast_floats(closed_loop.gains, jdtype)
+    return spec, cfg, with_sensor, bsens, cast_floats(closed_loop.gains, jdtype)
 
 
 def run_sweep(
@@ -300,7 +246,7 @@ def run_sweep(
     mesh = device_mesh(devices)
     n_dev = int(mesh.devices.size)
     n_proc, pid = jax.process_count(), jax.process_index()
-    chunk_len, per_dev, n_blk = plan_chunks(n, chunk, n_dev, block)
+    chunk_len = plan_chunks(n, chunk, n_dev, block)[0]
     if n_proc > 1:
         from jax.experimental import multihost_utils as mh
 
@@ -310,14 +256,10 @@ def run_sweep(
     n_rounds = _ceil(n_chunks, n_proc)
 
     key_data = jax.random.key_data(jax.random.key(seed))
-    devs = list(mesh.devices.flat)
     t_c = time.perf_counter()
-    dev_args = [jax.device_put((gains, jnp.asarray(bsens), key_data), d) for d in devs]
-    sig = (jax.tree_util.tree_structure(gains),
-           tuple((np.shape(v), jnp.asarray(v).dtype) for v in jax.tree_util.tree_leaves(gains)))  # fmt: skip
-    compiled = _compile(cfg, closed_loop.controller, spec, jdtype, with_sensor, per_dev, n_blk, tuple(devs), sig,
-                        dev_args)  # fmt: skip
-    out_shape = compiled[0].out_info
+    runner = DeviceMap(_one_sample(cfg, closed_loop.controller, spec, jdtype, with_sensor), np.arange(chunk_len),
+                       (gains, jnp.asarray(bsens), key_data), devices=mesh.devices.flat, block=block, lanes=ALIGN,
+                       key=("sweep", cfg, closed_loop.controller, spec, str(jdtype), with_sensor))  # fmt: skip
     compile_s = time.perf_counter() - t_c
 
     summary = writer = None
@@ -343,31 +285,20 @@ def run_sweep(
         ck_dir.mkdir(exist_ok=True)
 
     def dispatch(r):
-        """Start chunk ``r * n_proc + pid`` on every local device (asynchronously)."""
-        c = r * n_proc + pid
-        if c >= n_chunks:  # nothing left for this process in the last round
-            return [jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), out_shape)] * len(devs)
-        # one host thread per device: the calls run concurrently even where the CPU client
-        # executes a computation in the calling thread
-        return [pool.submit(f, np.int64(c * chunk_len + k * per_dev), *a)
-                for k, (f, a) in enumerate(zip(compiled, dev_args))]  # fmt: skip
+        """Start chunk ``r * n_proc + pid`` on every local device (asynchronously); a process
+        with nothing left in the last round recomputes the last chunk (discarded)."""
+        return runner.start(np.arange(chunk_len) + min(r * n_proc + pid, n_chunks - 1) * chunk_len)
 
-    def fetch(parts):
-        """The chunk's outputs on the host, devices concatenated in mesh order."""
-        parts = [p.result() if isinstance(p, Future) else p for p in parts]
-        host = [jax.tree_util.tree_map(lambda v: np.asarray(v).reshape((-1,) + v.shape[2:]), p) for p in parts]
-        return jax.tree_util.tree_map(lambda *v: np.concatenate(v), *host)
-
-    pool = ThreadPoolExecutor(max_workers=len(devs), thread_name_prefix="sweep-device")
     ru0 = resource.getrusage(resource.RUSAGE_SELF)
     t_run = time.perf_counter()
+    current = None
     try:
         pending = dispatch(start) if start < n_rounds else None
         for r in range(start, n_rounds):
             current = pending
             if r + 1 < n_rounds:
                 pending = dispatch(r + 1)  # runs while this round is written and reduced
-            local = fetch(current)
+            local = current.result()
             if n_proc > 1:
                 gathered = mh.process_allgather(local)
                 parts = [jax.tree_util.tree_map(lambda v, q=q: v[q], gathered) for q in range(n_proc)]
@@ -390,7 +321,9 @@ def run_sweep(
                 if progress is not None:
                     progress(done, n, time.perf_counter() - t_run)
     except KeyboardInterrupt:
-        pool.shutdown(wait=False, cancel_futures=True)
+        for p in (current, pending):
+            if p is not None:
+                p.cancel()
         if writer is not None:
             writer.abandon()
         partial = None
@@ -404,7 +337,6 @@ def run_sweep(
             atomic_write_text(Path(out) / "summary.json", json.dumps(partial, indent=1))
         raise SweepInterrupted(done, n, partial) from None
     run_s = time.perf_counter() - t_run
-    pool.shutdown()
     ru1 = resource.getrusage(resource.RUSAGE_SELF)
     cpu_s = (ru1.ru_utime + ru1.ru_stime) - (ru0.ru_utime + ru0.ru_stime)
     if writer is not None:
