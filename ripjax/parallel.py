@@ -188,7 +188,8 @@ class DeviceMap:
     fitness and gradient). A batch of ``b`` samples is padded (repeating the last) to
     ``n_dev * per_device`` (:func:`plan`); device ``d`` takes samples ``d per_device +
     [0, per_device)`` in ``lax.map`` blocks. Every device runs **the same single-device
-    program**, compiled from one trace for each device and called from one host thread per
+    program**, compiled for each device (an XLA CPU executable runs only on the device it
+    was compiled for; the compilations run concurrently) and called from one host thread per
     device. It is deliberately not an SPMD program (``shard_map``, ``jit`` with a
     ``NamedSharding``, ``pmap``): XLA compiles a multi-device module through another
     pipeline than a one-device module, and the two round differently (measured: 1-ulp
@@ -217,7 +218,7 @@ class DeviceMap:
             (v.shape, str(v.dtype), getattr(v, "weak_type", False)) for v in jax.tree_util.tree_leaves((args[0], self.shared[0])))  # fmt: skip
         ck = (fn if key is None else key, self.per, self.n_blk, sig, opts and opts["xla_cpu_prefer_vector_width"])
         todo = [(d, a, s) for d, a, s in zip(self.devs, args, self.shared) if (ck, d) not in _COMPILED]
-        if todo:  # the same trace, lowered and compiled for each device not compiled for yet
+        if todo:  # the same program, lowered and compiled for each device not compiled for yet
             prog = _program(fn, self.n_blk)
             low = [jax.jit(prog, in_shardings=SingleDeviceSharding(d), out_shardings=SingleDeviceSharding(d))
                    .lower(a, s) for d, a, s in todo]  # fmt: skip

@@ -364,7 +364,8 @@ def tune(
         try:
             state = meth.restore(data)
             hist = {k[5:]: list(np.asarray(v)) for k, v in data.items() if k.startswith("hist_")}
-            hist["best"][-1], hist["mean"][-1]  # noqa: B018 (present and not empty)
+            if not (hist.get("best") and hist.get("mean")):
+                raise KeyError("hist_best")
             rollouts, computed = int(data["rollouts"]), int(data["computed"])
             compute_prev, compile_prev = float(data["compute_s"]), float(data["compile_s"])
         except (KeyError, IndexError, TuneError, ValueError, TypeError) as e:
