@@ -177,7 +177,7 @@ def test_a_failed_design_gets_the_failure_penalty():
 
     write = prob._write
     prob._write = lambda v: (write(v)[0], v[0] < 100.0)
-    met, fit = prob._evaluate(jnp.asarray([[0.5], [0.9]]))
+    met, fit = prob.evaluate(jnp.asarray([[0.5], [0.9]]))
     assert bool(met.success[0, 0]) and not bool(met.diverged[0, 0])
     assert not bool(met.success[1, 0]) and bool(met.diverged[1, 0])
     c = prob.cfg
