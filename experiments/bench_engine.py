@@ -209,14 +209,6 @@ def hlo_step_counts(compiled_text: str) -> dict:
 # ---- the measurements ---------------------------------------------------------------------
 
 
-def _plant():
-    """qube2 without its 2 ms input delay: the open-loop input has no controller sample to
-    hold a delayed command over (the batch runners refuse a delay > ctrl_every * dt = 1 ms)."""
-    import ripjax
-
-    return ripjax.preset("qube2")._replace(delay=0.0)
-
-
 def bench_ripjax(runner, b, dtype_name, timer, budget_s, label, idle_s=0.0):
     """Time one (batch, dtype): first call (compile), then runs until ``budget_s`` is spent
     (2 to 10 of them); the rate is from the fastest (least disturbed) run."""
@@ -226,7 +218,7 @@ def bench_ripjax(runner, b, dtype_name, timer, budget_s, label, idle_s=0.0):
 
     import ripjax
 
-    p = _plant()
+    p = ripjax.preset("qube2")
     ctrl, gains = ripjax.parse_input_spec(f"const:{LEVEL}", DURATION)
     cfg = ripjax.RolloutConfig(duration=DURATION, dt=DT)
     x0 = jnp.asarray(_initial_states(b, np.dtype(dtype_name)))
@@ -550,7 +542,7 @@ def _hlo_counts(b, dtype_name):
     import ripjax
     from ripjax import parallel
 
-    p = _plant()
+    p = ripjax.preset("qube2")
     ctrl, gains = ripjax.parse_input_spec(f"const:{LEVEL}", DURATION)
     cfg = ripjax.RolloutConfig(duration=DURATION, dt=DT)
     x0 = jnp.asarray(_initial_states(b, np.dtype(dtype_name)))
