@@ -54,6 +54,7 @@ from .controllers.swingup import (
     pd_swingup,
     stall_acceleration,
 )
+from .dynamics import upright_energy
 from .engine import RolloutConfig
 from .params import PlantParams
 from .sensors import Sensor
@@ -150,7 +151,7 @@ def default_config(model: PlantParams, name: str, preset_name: str | None = None
         q, r = list(np.diag(THESIS_Q)), 0.01
     else:
         q, r = [10.0, 0.0, 10.0, 0.0], (1.0 if preset_name == "rotpen" else 3.0)
-    e_up = 2.0 * model.m_p * model.g * model.l_1
+    e_up = upright_energy(model)
     a_max = 0.5 * stall_acceleration(model)
     full = {
         "timing": {"ctrl_dt": 2e-3},

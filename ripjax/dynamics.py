@@ -60,6 +60,8 @@ __all__ = [
     "potential_energy",
     "total_energy",
     "pendulum_energy",
+    "pivot_inertia",
+    "upright_energy",
     "wrap_angle",
 ]
 
@@ -70,6 +72,16 @@ INPUTS: tuple[str, ...] = ("voltage", "torque")
 def wrap_angle(a):
     """Wrap an angle to ``[-pi, pi)``."""
     return (a + jnp.pi) % (2.0 * jnp.pi) - jnp.pi
+
+
+def pivot_inertia(p: PlantParams):
+    r"""The pendulum's inertia about its hinge, :math:`\hat J_p = J_p + m_p l_1^2` [kg m^2]."""
+    return p.J_p + p.m_p * p.l_1**2
+
+
+def upright_energy(p: PlantParams):
+    r"""The pendulum energy upright at rest, :math:`E_{up} = 2 m_p g l_1` [J] (:func:`pendulum_energy`)."""
+    return 2.0 * p.m_p * p.g * p.l_1
 
 
 def motor_gains(p: PlantParams):
@@ -104,7 +116,7 @@ def friction_torques(p: PlantParams, theta_dot, alpha_dot):
 def mass_matrix(p: PlantParams, alpha):
     """Entries ``(m11, m12, m22)`` of the symmetric mass matrix M(alpha) [kg m^2]."""
     s, c = sincos(alpha)
-    j_hat = p.J_p + p.m_p * p.l_1**2
+    j_hat = pivot_inertia(p)
     m11 = p.J_a + p.m_p * p.l_a**2 + j_hat * s * s
     m12 = p.m_p * p.l_a * p.l_1 * c
     return m11, m12, j_hat
@@ -121,7 +133,7 @@ def _accelerations_sc(p: PlantParams, s, c, theta_dot, alpha_dot, tau, tau_p):
     value of a rollout step (21 sin/cos evaluations per step instead of 8, measured in the
     optimized HLO). The two forms agree to round-off.
     """
-    j_hat = p.J_p + p.m_p * p.l_1**2
+    j_hat = pivot_inertia(p)
     k = p.m_p * p.l_a * p.l_1
     s2 = 2.0 * s * c  # sin(2 alpha)
     m11 = p.J_a + p.m_p * p.l_a**2 + j_hat * s * s
@@ -189,8 +201,8 @@ def total_energy(p: PlantParams, x):
 def pendulum_energy(p: PlantParams, x):
     r"""Pendulum energy for swing-up, :math:`E = \tfrac12 \hat J_p \dot\alpha^2 + m_p g l_1 (1-\cos\alpha)`.
 
-    Zero at the hanging rest, ``2 m_p g l_1`` at the upright rest [J].
+    Zero at the hanging rest, :func:`upright_energy` at the upright rest [J]; ``x`` has
+    shape ``(..., 4)`` (a NumPy array too).
     """
     x = jnp.asarray(x)
-    j_hat = p.J_p + p.m_p * p.l_1**2
-    return 0.5 * j_hat * x[..., 3] ** 2 + potential_energy(p, x)
+    return 0.5 * pivot_inertia(p) * x[..., 3] ** 2 + potential_energy(p, x)

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .dynamics import motor_gains, vector_field
+from .dynamics import motor_gains, pivot_inertia, vector_field
 from .params import PlantParams
 
 __all__ = [
@@ -129,7 +129,7 @@ def analytic_linearization(p: PlantParams, at: str = "upright") -> LinearModel:
     c0 = {"upright": -1.0, "down": 1.0}[at]
     m11 = p.J_a + p.m_p * p.l_a**2
     m12 = c0 * p.m_p * p.l_a * p.l_1
-    m22 = p.J_p + p.m_p * p.l_1**2
+    m22 = pivot_inertia(p)
     det = m11 * m22 - m12**2
     k_u, k_th = motor_gains(p)
     d1, d2 = p.b_a + k_th, p.b_p

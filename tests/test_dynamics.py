@@ -113,6 +113,11 @@ def test_pendulum_energy_reference_points(any_preset):
     assert float(dynamics.pendulum_energy(p, jnp.zeros(4))) == 0.0
     up = float(dynamics.pendulum_energy(p, jnp.array([0.0, 0.0, np.pi, 0.0])))
     assert up == pytest.approx(2 * p.m_p * p.g * p.l_1, rel=1e-12)
+    assert float(dynamics.upright_energy(p)) == pytest.approx(up, rel=1e-12)
+    # the kinetic part at alpha = 0 with the arm at rest: 1/2 J_hat alpha_dot^2 (mass matrix m22)
+    e = float(dynamics.pendulum_energy(p, np.array([0.0, 0.0, 0.0, 2.0])))  # a NumPy state works too
+    assert e == pytest.approx(2.0 * float(dynamics.mass_matrix(p, 0.0)[2]), rel=1e-12)
+    assert float(dynamics.pivot_inertia(p)) == pytest.approx(p.J_p + p.m_p * p.l_1**2, rel=1e-15)
 
 
 def test_wrap_angle():

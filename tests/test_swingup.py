@@ -8,7 +8,7 @@ import pytest
 import ripjax
 from ripjax.closed_loop import build
 from ripjax.controllers import Controller
-from ripjax.controllers.swingup import energy, energy_acceleration
+from ripjax.controllers.swingup import energy_acceleration
 from ripjax.batch import rollout_batch
 
 
@@ -30,7 +30,7 @@ def _one_swing(n: float, l: float = 0.2, g: float = 9.81, dt: float = 1e-4, t_en
     x = np.array([0.0, 0.0])
     sign0 = None
     for _ in range(int(t_end / dt)):
-        e = float(energy(l * l, g * l, x[0], x[1]))
+        e = 0.5 * l * l * x[1] ** 2 + g * l * (1.0 - np.cos(x[0]))  # per unit mass
         acc = float(law(e, x[0], x[1]))
         k1 = f(x, acc)
         k2 = f(x + 0.5 * dt * k1, acc)
@@ -117,8 +117,8 @@ def test_ebpd_outer_loop_fades_at_the_reference_energy(rotpen):
     cl = build("ebpd", rotpen, preset_name="rotpen")
     g = cl.gains
     # a state with exactly the reference energy: the arm reference is zero, only the inner loop acts
-    j_hat = float(g["j_hat"])
-    x = jnp.array([0.2, 1.0, np.pi / 2, np.sqrt(2 * (float(g["e_ref"]) - float(g["mgl"])) / j_hat)])
+    j_hat, mgl = rotpen.J_p + rotpen.m_p * rotpen.l_1**2, rotpen.m_p * rotpen.g * rotpen.l_1
+    x = jnp.array([0.2, 1.0, np.pi / 2, np.sqrt(2 * (float(g["e_ref"]) - mgl) / j_hat)])
     u, _ = cl.controller.step(g, (), ripjax.Observation(x=x, y=None), 0.0)
     assert float(u) == pytest.approx(-float(g["kp_theta"]) * 0.2 - float(g["kd_theta"]) * 1.0, rel=1e-9)
     # E_r = 0 ("the thesis's E_r = 0" read in ripjax's energy origin) reverses the outer loop
@@ -127,7 +127,7 @@ def test_ebpd_outer_loop_fades_at_the_reference_energy(rotpen):
     y = jnp.array([0.0, 0.0, 0.3, 1.0])
     u_pd, _ = pd.controller.step(pd.gains, (), ripjax.Observation(x=y, y=None), 0.0)
     u_0, _ = cl.controller.step(g0, (), ripjax.Observation(x=y, y=None), 0.0)
-    e_frac = float(energy(g0["j_hat"], g0["mgl"], 0.3, 1.0)) / float(g0["e_up"])
+    e_frac = (0.5 * j_hat * 1.0**2 + mgl * (1.0 - np.cos(0.3))) / (2.0 * mgl)
     assert float(u_0) == pytest.approx(-e_frac * float(u_pd), rel=1e-9)
 
 

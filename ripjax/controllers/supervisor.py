@@ -26,10 +26,10 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-from ..dynamics import wrap_angle
+from ..dynamics import pendulum_energy, pivot_inertia, upright_energy, wrap_angle
 from ..params import PlantParams
 from .base import Controller
-from .swingup import energy
+from .swingup import nominal_model
 
 __all__ = ["supervisor", "supervisor_gains", "SupervisorState"]
 
@@ -59,7 +59,7 @@ def supervisor_gains(
         raise ValueError(f"alpha_release must be in [alpha_switch = {alpha_switch}, pi], got {alpha_release}")
     if not energy_frac > 0:
         raise ValueError(f"energy_frac must be > 0, got {energy_frac}")
-    e_up = 2.0 * model.m_p * model.g * model.l_1
+    e_up = upright_energy(model)
     return {
         "swing": swing_gains,
         "stab": stab_gains,
@@ -67,7 +67,9 @@ def supervisor_gains(
         "alpha_release": jnp.asarray(alpha_release),
         "energy_frac": jnp.asarray(energy_frac),
         "e_ref": jnp.asarray(e_up if e_ref is None else e_ref),
-        "j_hat": jnp.asarray(model.J_p + model.m_p * model.l_1**2),
+        "model": nominal_model(model),
+        # tuning/grad.py's surrogate still reads these two; drop them with it
+        "j_hat": jnp.asarray(pivot_inertia(model)),
         "mgl": jnp.asarray(model.m_p * model.g * model.l_1),
     }
 
@@ -86,7 +88,7 @@ def supervisor(swing: Controller, stab: Controller) -> Controller:
     def step(gains, cstate, obs, t):
         x = obs.x
         err = jnp.abs(wrap_angle(x[2] - jnp.pi))
-        e = energy(gains["j_hat"], gains["mgl"], x[2], x[3])
+        e = pendulum_energy(gains["model"], x)
         near = (err < gains["alpha_switch"]) & (jnp.abs(gains["e_ref"] - e) <= gains["energy_frac"] * jnp.abs(gains["e_ref"]))
         fallen = err > gains["alpha_release"]
         mode = jnp.where(cstate.mode == 0, near, ~fallen).astype(jnp.int32)

@@ -59,7 +59,7 @@ import functools
 
 import jax.numpy as jnp
 
-from ..dynamics import motor_gains, wrap_angle
+from ..dynamics import motor_gains, pendulum_energy, pivot_inertia, upright_energy, wrap_angle
 from ..fastmath import sincos
 from ..params import PlantParams
 from .base import Controller
@@ -69,6 +69,7 @@ __all__ = [
     "energy_acceleration",
     "energy_gains",
     "energy_swingup",
+    "nominal_model",
     "pd_gains",
     "pd_swingup",
     "ebpd_gains",
@@ -86,7 +87,7 @@ def _sgn(v):
 
 
 def energy(j_hat, mgl, alpha, alpha_dot):
-    """Pendulum energy ``0.5 J_hat alpha_dot^2 + mgl (1 - cos alpha)`` [J]."""
+    """Deprecated: :func:`ripjax.dynamics.pendulum_energy` (kept while ``tuning/grad.py`` imports it)."""
     _, c = sincos(alpha)
     return 0.5 * j_hat * alpha_dot**2 + mgl * (1.0 - c)
 
@@ -105,7 +106,7 @@ def stall_acceleration(p: PlantParams) -> float:
     """Arm acceleration [rad/s^2] at ``V_max`` from rest, pendulum hanging (an upper bound)."""
     k_u, _ = motor_gains(p)
     m11 = p.J_a + p.m_p * p.l_a**2
-    j_hat = p.J_p + p.m_p * p.l_1**2
+    j_hat = pivot_inertia(p)
     m_eff = m11 - (p.m_p * p.l_a * p.l_1) ** 2 / j_hat  # arm inertia with the pendulum free
     return float(k_u * p.V_max / m_eff)
 
@@ -113,7 +114,7 @@ def stall_acceleration(p: PlantParams) -> float:
 def energy_gains(model: PlantParams, *, mu=None, a_max=None, e_ref=None, k_c=0.0, k_cd=0.0) -> dict:
     """Defaults: ``E_r = E_up``; ``a_max`` half the stall acceleration; ``mu`` such that
     ``mu E_up = 10 a_max`` (close to bang-bang far from the target energy)."""
-    e_up = 2.0 * model.m_p * model.g * model.l_1
+    e_up = upright_energy(model)
     a_max = 0.5 * stall_acceleration(model) if a_max is None else a_max
     mu = 10.0 * a_max / e_up if mu is None else mu
     return {
@@ -122,19 +123,24 @@ def energy_gains(model: PlantParams, *, mu=None, a_max=None, e_ref=None, k_c=0.0
         "e_ref": jnp.asarray(e_up if e_ref is None else e_ref),
         "k_c": jnp.asarray(k_c),
         "k_cd": jnp.asarray(k_cd),
-        "model": jnp.asarray(list(model), dtype=jnp.float64),  # PlantParams as a vector
+        "model": nominal_model(model),
     }
 
 
-def _model(gains) -> PlantParams:
-    return PlantParams(*[gains["model"][i] for i in range(len(PlantParams._fields))])
+def nominal_model(model: PlantParams) -> PlantParams:
+    """``model`` as the float64 ``PlantParams`` pytree that the controllers' gains carry."""
+    return PlantParams(*(jnp.asarray(v, dtype=jnp.float64) for v in model))
+
+
+def _model(gains) -> PlantParams:  # kept while tuning/grad.py imports it
+    return gains["model"]
 
 
 def arm_acceleration_to_voltage(p: PlantParams, x, a):
     """Voltage that produces arm acceleration ``a`` on the nominal model ``p`` (see module)."""
     th_d, al, al_d = x[1], x[2], x[3]
     s, c = sincos(al)
-    j_hat = p.J_p + p.m_p * p.l_1**2
+    j_hat = pivot_inertia(p)
     k = p.m_p * p.l_a * p.l_1
     s2 = 2.0 * s * c
     r2 = -p.b_p * al_d + 0.5 * j_hat * s2 * th_d**2 - p.m_p * p.g * p.l_1 * s
@@ -153,10 +159,8 @@ def energy_swingup() -> Controller:
 
     def step(gains, cstate, obs, t):
         del t
-        p = _model(gains)
-        x = obs.x
-        j_hat = p.J_p + p.m_p * p.l_1**2
-        e = energy(j_hat, p.m_p * p.g * p.l_1, x[2], x[3])
+        p, x = gains["model"], obs.x
+        e = pendulum_energy(p, x)
         a = energy_acceleration(e, gains["e_ref"], x[2], x[3], gains["mu"], jnp.inf)
         a = jnp.clip(a - gains["k_c"] * x[0] - gains["k_cd"] * x[1], -gains["a_max"], gains["a_max"])
         return arm_acceleration_to_voltage(p, x, a), cstate
@@ -191,13 +195,10 @@ def pd_swingup() -> Controller:
 
 def ebpd_gains(model: PlantParams, *, e_ref=None, **pd) -> dict:
     g = pd_gains(**pd)
-    e_up = 2.0 * model.m_p * model.g * model.l_1
-    g.update(
-        e_ref=jnp.asarray(e_up if e_ref is None else e_ref),
-        e_up=jnp.asarray(e_up),
-        j_hat=jnp.asarray(model.J_p + model.m_p * model.l_1**2),
-        mgl=jnp.asarray(model.m_p * model.g * model.l_1),
-    )
+    e_up = upright_energy(model)
+    g.update(e_ref=jnp.asarray(e_up if e_ref is None else e_ref), model=nominal_model(model))
+    # tuning/grad.py's surrogate still reads these three; drop them with it
+    g.update(e_up=jnp.asarray(e_up), j_hat=jnp.asarray(pivot_inertia(model)), mgl=jnp.asarray(model.m_p * model.g * model.l_1))
     return g
 
 
@@ -209,9 +210,7 @@ def ebpd_swingup() -> Controller:
 
     def step(gains, cstate, obs, t):
         del t
-        x = obs.x
-        e = energy(gains["j_hat"], gains["mgl"], x[2], x[3])
-        scale = (gains["e_ref"] - e) / gains["e_up"]
-        return _pd_voltage(gains, x, scale), cstate
+        scale = (gains["e_ref"] - pendulum_energy(gains["model"], obs.x)) / upright_energy(gains["model"])
+        return _pd_voltage(gains, obs.x, scale), cstate
 
     return Controller(init=init, step=step, name="ebpd")

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..closed_loop import ClosedLoop, parse_name
+from ..dynamics import motor_gains, pivot_inertia, upright_energy
 from ..params import PlantParams
 
 __all__ = ["Program", "ExportError", "build_program"]
@@ -105,18 +106,17 @@ def _lqg(prog: Program, g, p: str) -> str:
     return prog.let(f"{l_}u", "-" + _dot(p + "K", 0, 4, eh))
 
 
-def _energy_terms(prog, p, j_hat, mgl, x):
-    prog.const(f"{p}J_HAT", j_hat)
-    prog.const(f"{p}MGL", mgl)
+def _energy_terms(prog, p, model, x):
+    prog.const(f"{p}J_HAT", pivot_inertia(model))
+    prog.const(f"{p}MGL", model.m_p * model.g * model.l_1)
     l_ = p.lower()
     return prog.let(f"{l_}en", f"0.5 * {p}J_HAT * {x[3]} * {x[3]} + {p}MGL * (1.0 - cos({x[2]}))")
 
 
 def _energy(prog: Program, g, x, p: str) -> str:
     l_ = p.lower()
-    m = PlantParams(*np.asarray(g["model"], dtype=np.float64).tolist())
-    j_hat = m.J_p + m.m_p * m.l_1**2
-    k_u = m.eta_g * m.K_g * m.eta_m * m.k_t / m.R_m
+    m = PlantParams(*(float(v) for v in g["model"]))
+    k_u, k_th = motor_gains(m)
     for nm in ("mu", "a_max", "e_ref", "k_c", "k_cd"):
         prog.const(f"{p}{nm.upper()}", g[nm])
     prog.const(f"{p}KMC", m.m_p * m.l_a * m.l_1)  # k = m_p l_a l_1
@@ -124,8 +124,8 @@ def _energy(prog: Program, g, x, p: str) -> str:
     prog.const(f"{p}B_P", m.b_p)
     prog.const(f"{p}B_A", m.b_a)
     prog.const(f"{p}K_U", k_u)
-    prog.const(f"{p}K_TH", k_u * m.K_g * m.k_m)
-    en = _energy_terms(prog, p, j_hat, m.m_p * m.g * m.l_1, x)
+    prog.const(f"{p}K_TH", k_th)
+    en = _energy_terms(prog, p, m, x)
     th, thd, al, ald = x
     prog.let(f"{l_}a0", f"-{p}MU * ({p}E_REF - {en}) * sgn({ald} * cos({al}))")
     prog.let(f"{l_}a", f"clip({l_}a0 - {p}K_C * {th} - {p}K_CD * {thd}, -{p}A_MAX, {p}A_MAX)")
@@ -151,9 +151,9 @@ def _pd(prog: Program, g, x, p: str, scale: str) -> str:
 
 def _ebpd(prog: Program, g, x, p: str) -> str:
     l_ = p.lower()
-    en = _energy_terms(prog, p, g["j_hat"], g["mgl"], x)
+    en = _energy_terms(prog, p, g["model"], x)
     prog.const(f"{p}E_REF", g["e_ref"])
-    prog.const(f"{p}E_UP", g["e_up"])
+    prog.const(f"{p}E_UP", upright_energy(g["model"]))
     prog.let(f"{l_}scale", f"({p}E_REF - {en}) / {p}E_UP")
     return _pd(prog, g, x, p, f"{l_}scale")
 
@@ -198,7 +198,7 @@ def build_program(loop: ClosedLoop, v_max: float, rig_gains=None) -> Program:
         prog.const("SUP_ALPHA_RELEASE", gains["alpha_release"])
         prog.const("SUP_ENERGY_FRAC", gains["energy_frac"])
         prog.const("SUP_E_REF", gains["e_ref"])
-        en = _energy_terms(prog, "SUP_", gains["j_hat"], gains["mgl"], x)
+        en = _energy_terms(prog, "SUP_", gains["model"], x)
         prog.state["mode"] = 0.0
         prog.let("sup_err", f"fabs(wrap({x[2]} - PI))")
         prog.let("sup_near", f"(sup_err < SUP_ALPHA_SWITCH) * (fabs(SUP_E_REF - {en}) <= SUP_ENERGY_FRAC * fabs(SUP_E_REF))")
