@@ -33,7 +33,8 @@ import numpy as np
 import ripjax
 from ripjax.controllers.open_loop import open_loop
 from ripjax.engine import RolloutConfig, delay_ctrl_every, rollout
-from ripjax.viz import as_trajectory, energy, upright_energy, wrap
+from ripjax.dynamics import pendulum_energy, upright_energy, wrap_angle
+from ripjax.viz import as_trajectory
 from ripjax.viz import figures as F
 from _results import OUT, write_results  # experiments/_results.py
 
@@ -66,8 +67,8 @@ def simulate(p, duration: float, kind: str, signal: str, gains: dict):
 def measures(p, tr) -> dict:
     """Behaviour numbers of one free response."""
     t, x = tr["t"], tr["x"]
-    a = wrap(x[:, 2])  # 0 hanging
-    e = energy(p, x)
+    a = np.asarray(wrap_angle(x[:, 2]))  # 0 hanging
+    e = np.asarray(pendulum_energy(p, x))
     e_up = upright_energy(p)
     # swings: turning points (alpha_dot changes sign) more than 1 degree off hanging
     ad = x[:, 3]

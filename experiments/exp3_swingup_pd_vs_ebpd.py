@@ -46,7 +46,8 @@ import ripjax
 from ripjax.closed_loop import build
 from ripjax.controllers.swingup import THESIS_PD
 from ripjax.engine import rollout
-from ripjax.viz import as_trajectory, energy, upright_energy, wrap
+from ripjax.dynamics import pendulum_energy, upright_energy, wrap_angle
+from ripjax.viz import as_trajectory
 from ripjax.viz import figures as F
 from _results import OUT, write_results  # experiments/_results.py
 
@@ -116,7 +117,7 @@ def simulate(p, cl):
 
 def measures(p, res, tr) -> dict:
     m = res.metrics
-    e = energy(p, tr.x) / upright_energy(p)
+    e = np.asarray(pendulum_energy(p, tr.x)) / upright_energy(p)
     sw = float(m.swingup_time)
     return {
         "success": bool(m.success),
@@ -124,7 +125,7 @@ def measures(p, res, tr) -> dict:
         "swingup_time_s": sw if np.isfinite(sw) else None,
         "stabilizer_ever_engaged": bool(np.any(tr.extra.get("mode", np.zeros(1)) == 1)),
         "max_energy_over_E_up": float(np.max(e)),
-        "final_alpha_err_deg": float(np.rad2deg(abs(wrap(float(res.x_final[2]) - np.pi)))),
+        "final_alpha_err_deg": float(np.rad2deg(abs(float(wrap_angle(float(res.x_final[2]) - np.pi))))),
         "theta_max_deg": float(np.rad2deg(m.theta_max)),
         "u_saturated_share": float(np.mean(np.abs(tr.u) >= float(p.V_max) - 1e-9)),
         "full_turns_of_pendulum": int(np.floor(np.max(np.abs(tr.x[:, 2])) / (2 * np.pi))),

@@ -39,7 +39,7 @@ LOOP = "energy+lqg"
 
 
 def space(p) -> SearchSpace:
-    e_up = 2 * p.m_p * p.g * p.l_1
+    e_up = float(ripjax.dynamics.upright_energy(p))
     return SearchSpace((
         Setting("energy.mu", 100.0, 1e6, "log"),
         Setting("energy.a_max", 10.0, 200.0, "log"),

@@ -44,7 +44,8 @@ Run::
 
     /tmp/venv/bin/python experiments/thesis_appendix.py
 
-Only NumPy and SciPy are needed.  ``lqr`` and ``lqe`` are written with
+The transcriptions need only NumPy and SciPy; :func:`energy_pumping_check` runs the
+plant of :mod:`ripjax.reference` with the energy of :mod:`ripjax.dynamics`.  ``lqr`` and ``lqe`` are written with
 :func:`scipy.linalg.solve_continuous_are` and return what MATLAB's functions of
 the same names return.
 """
@@ -370,13 +371,14 @@ def energy_pumping_check(horizon: float = 10.0, V_max: float = 10.0) -> dict[str
     R_m = 2.6 ohm).  For each case it returns ``(max E/E_r, first time E >=
     0.95 E_r or None)``.
     """
+    import jax
     from scipy.integrate import solve_ivp
 
+    from ripjax.dynamics import pendulum_energy, upright_energy
+    from ripjax.params import PlantParams
+    from ripjax.reference import deriv_numpy
+
     p = APPENDIX_A_PARAMS
-    mp, la, l1, g = p["mp"], p["la"], p["l1"], p["g"]
-    Jarm = p["Ja"] + p["ma"] * la**2
-    Jhat = p["Jp"] + mp * l1**2
-    Er = 2 * mp * g * l1
     mot = motor_constant_check()
     cases = {
         "script friction + script motor": (p["b1"], p["b2"], p["Ku"], p["Kth"]),
@@ -386,24 +388,19 @@ def energy_pumping_check(horizon: float = 10.0, V_max: float = 10.0) -> dict[str
     }
     out = {}
     for name, (ba, bp, Ku, Kth) in cases.items():
+        # the script's arm inertia is J_a + m_a l_a^2; a unit motor chain gives K_u, K_theta
+        plant = PlantParams(m_p=p["mp"], l_p=2 * p["l1"], l_1=p["l1"], J_p=p["Jp"], b_p=bp, m_a=p["ma"],
+                            l_a=p["la"], J_a=p["Ja"] + p["ma"] * p["la"] ** 2, b_a=ba, R_m=1.0, k_t=Ku,
+                            k_m=Kth / Ku, K_g=1.0, eta_m=1.0, eta_g=1.0, V_max=V_max, g=p["g"])  # fmt: skip
+        Er = float(upright_energy(plant))
+        energy = jax.jit(lambda x, plant=plant: pendulum_energy(plant, x))
 
-        def rhs(t, x, ba=ba, bp=bp, Ku=Ku, Kth=Kth):
-            _, thd, al, ald = x
-            E = 0.5 * Jhat * ald**2 + mp * g * l1 * (1 - np.cos(al))
-            V = -V_max * np.sign(ald * np.cos(al)) if E < Er else 0.0
-            c, s = np.cos(al), np.sin(al)
-            M = np.array([[Jarm + mp * la**2 + Jhat * s * s, mp * la * l1 * c], [mp * la * l1 * c, Jhat]])
-            f = np.array(
-                [
-                    Ku * V - (ba + Kth) * thd - Jhat * 2 * s * c * thd * ald + mp * la * l1 * s * ald**2,
-                    -bp * ald + Jhat * s * c * thd**2 - mp * g * l1 * s,
-                ]
-            )
-            qdd = np.linalg.solve(M, f)
-            return [thd, qdd[0], ald, qdd[1]]
+        def rhs(t, x, plant=plant, Er=Er, energy=energy):
+            V = -V_max * np.sign(x[3] * np.cos(x[2])) if float(energy(x)) < Er else 0.0
+            return deriv_numpy(plant, x, V)
 
         sol = solve_ivp(rhs, (0.0, horizon), [0.0, 0.0, 0.05, 0.0], max_step=2e-3)
-        E = 0.5 * Jhat * sol.y[3] ** 2 + mp * g * l1 * (1 - np.cos(sol.y[2]))
+        E = np.asarray(pendulum_energy(plant, sol.y.T))
         hit = np.nonzero(E >= 0.95 * Er)[0]
         out[name] = (float(E.max() / Er), float(sol.t[hit[0]]) if hit.size else None)
     return out

@@ -23,8 +23,8 @@ PACKAGES = ("ripjax", "tuning")
 # submodules); ``ripjax`` is the package face alone. Modules not listed are not checked.
 LAYERS = [
     ("ripjax.params", "ripjax.fastmath", "ripjax.sensors", "ripjax.data", "ripjax.io"),
-    ("ripjax.dynamics", "ripjax.reference", "ripjax.distributions", "ripjax.viz"),
-    ("ripjax.integrate", "ripjax.linear", "ripjax.riccati"),
+    ("ripjax.dynamics", "ripjax.reference", "ripjax.distributions"),
+    ("ripjax.integrate", "ripjax.linear", "ripjax.riccati", "ripjax.viz"),
     ("ripjax.controllers",),
     ("ripjax.engine",),
     ("ripjax.batch", "ripjax.closed_loop"),

@@ -6,7 +6,16 @@ import numpy as np
 import pytest
 
 import ripjax
-from ripjax.viz import as_trajectory, energy, heteroclinic_orbit, signals, upright_energy, wrap
+from ripjax.dynamics import pendulum_energy, upright_energy, wrap_angle
+from ripjax.viz import as_trajectory, heteroclinic_orbit, signals
+
+
+def energy(p, x):
+    return np.asarray(pendulum_energy(p, x))
+
+
+def wrap(a):
+    return np.asarray(wrap_angle(a))
 from ripjax.viz import figures as F
 
 pytest.importorskip("matplotlib")
@@ -30,8 +39,10 @@ def test_heteroclinic_orbit_is_the_upright_energy_level(any_preset):
     x = np.stack([0 * a, 0 * a, a, w], axis=1)
     np.testing.assert_allclose(energy(any_preset, x), upright_energy(any_preset), rtol=1e-12)
     assert w[0] == pytest.approx(0.0, abs=1e-9) and w[-1] == pytest.approx(0.0, abs=1e-9)  # the upright saddles
-    np.testing.assert_allclose(energy(any_preset, np.array([0, 0, 0.7, -1.1])),
-                               ripjax.pendulum_energy(any_preset, np.array([0, 0, 0.7, -1.1])))  # fmt: skip
+    p = any_preset  # the energy the figures draw, against its closed form in NumPy
+    s = signals({"t": np.zeros(1), "x": np.array([[0.0, 0.0, 0.7, -1.1]]), "u": np.zeros(1)}, p)
+    closed = 0.5 * (p.J_p + p.m_p * p.l_1**2) * 1.1**2 + p.m_p * p.g * p.l_1 * (1.0 - np.cos(0.7))
+    np.testing.assert_allclose(s["energy"], closed, rtol=1e-12)
 
 
 def test_signals_and_trajectory_readers(tmp_path):

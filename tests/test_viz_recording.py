@@ -11,7 +11,12 @@ import pytest
 import ripjax
 from ripjax.closed_loop import build
 from ripjax.engine import RolloutConfig, rollout
-from ripjax.viz import as_trajectory, wrap
+from ripjax.dynamics import wrap_angle
+from ripjax.viz import as_trajectory
+
+
+def wrap(a):
+    return np.asarray(wrap_angle(a))
 from ripjax.viz import recording as R
 
 rr = pytest.importorskip("rerun")

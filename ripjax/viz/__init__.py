@@ -24,16 +24,15 @@ from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
+from ..dynamics import pendulum_energy, pivot_inertia, upright_energy, wrap_angle
+
 __all__ = [
     "TrajectoryData",
     "as_trajectory",
     "from_rollout",
     "save_npz",
     "signals",
-    "energy",
-    "upright_energy",
     "heteroclinic_orbit",
-    "wrap",
     # ripjax.viz.recording (imports rerun on first use)
     "record_trajectory",
     "record_npz",
@@ -167,23 +166,11 @@ def save_npz(path, traj, *, metrics: Mapping | None = None, **meta) -> None:
     )
 
 
-def wrap(a):
-    """Angle wrapped to ``[-pi, pi)``."""
-    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
-
-
-def upright_energy(params) -> float:
-    """``E_up = 2 m_p g l_1`` [J], the pendulum energy upright at rest."""
-    return float(2.0 * params.m_p * params.g * params.l_1)
-
-
-def energy(params, x) -> np.ndarray:
-    r"""Pendulum energy :math:`\tfrac12 \hat J_p \dot\alpha^2 + m_p g l_1 (1 - \cos\alpha)` [J]
-    of states ``x`` (..., 4), in NumPy (same as :func:`ripjax.dynamics.pendulum_energy`)."""
-    x = np.asarray(x, dtype=np.float64)
-    j_hat = float(params.J_p + params.m_p * params.l_1**2)
-    mgl = float(params.m_p * params.g * params.l_1)
-    return 0.5 * j_hat * x[..., 3] ** 2 + mgl * (1.0 - np.cos(x[..., 2]))
+def energy_signals(params, x, e_ref: float | None = None) -> tuple[np.ndarray, float]:
+    """``(E, E_r)``: :func:`ripjax.dynamics.pendulum_energy` of states ``x`` (..., 4) as a
+    float64 NumPy array [J], and ``e_ref`` or :func:`~ripjax.dynamics.upright_energy` [J]."""
+    e = np.asarray(pendulum_energy(params, np.asarray(x, dtype=np.float64)))
+    return e, float(upright_energy(params) if e_ref is None else e_ref)
 
 
 def signals(traj, params=None, *, e_ref: float | None = None) -> dict[str, np.ndarray]:
@@ -199,14 +186,13 @@ def signals(traj, params=None, *, e_ref: float | None = None) -> dict[str, np.nd
         "t": tr.t,
         "theta": tr.x[:, 0],
         "alpha": tr.x[:, 2],
-        "alpha_err": wrap(tr.x[:, 2] - np.pi),
+        "alpha_err": np.asarray(wrap_angle(tr.x[:, 2] - np.pi)),
         "theta_dot": tr.x[:, 1],
         "alpha_dot": tr.x[:, 3],
         "u": tr.u,
     }
     if params is not None:
-        out["energy"] = energy(params, tr.x)
-        ref = upright_energy(params) if e_ref is None else float(e_ref)
+        out["energy"], ref = energy_signals(params, tr.x, e_ref)
         out["energy_ref"] = np.full_like(tr.t, ref)
     for k, v in tr.extra.items():
         out[k] = np.asarray(v, dtype=np.float64)
@@ -222,7 +208,6 @@ def heteroclinic_orbit(params, n: int = 401) -> tuple[np.ndarray, np.ndarray]:
     (thesis eq. 5.6, corrected: errata E4). Returns ``alpha`` on ``[-pi, pi]`` (n,) and the
     upper branch ``alpha_dot >= 0`` (n,); the lower branch is its negative.
     """
-    j_hat = float(params.J_p + params.m_p * params.l_1**2)
-    w0 = np.sqrt(float(params.m_p * params.g * params.l_1) / j_hat)
+    w0 = np.sqrt(float(params.m_p * params.g * params.l_1) / float(pivot_inertia(params)))
     a = np.linspace(-np.pi, np.pi, n)
     return a, 2.0 * w0 * np.cos(a / 2.0)

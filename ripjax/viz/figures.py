@@ -24,7 +24,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from . import heteroclinic_orbit, signals, upright_energy
+from ..dynamics import upright_energy
+from . import heteroclinic_orbit, signals
 
 __all__ = [
     "SIGNALS",
@@ -162,7 +163,7 @@ def plot_panels(
         if sig == "alpha_err" and band_deg:
             ax.axhspan(-band_deg, band_deg, color="0.85", zorder=0, label=f"±{band_deg:g}°")
         if sig == "energy" and params is not None and not isinstance(params, Mapping):
-            ax.axhline(upright_energy(params), color="k", linestyle=":", linewidth=1.0, label="E_up = 2 m_p g l_1")
+            ax.axhline(float(upright_energy(params)), color="k", linestyle=":", linewidth=1.0, label="E_up = 2 m_p g l_1")
         ax.set_ylabel(f"{name} [{unit}]" if unit != "-" else name, fontsize=8.5)
         if pan.get("title"):
             ax.set_title(pan["title"], fontsize=9.5)
@@ -287,7 +288,7 @@ def energy_plot(
         style = dict((styles or {}).get(label, {}))
         style.setdefault("linewidth", 1.3)
         pl = _plant(params, label)
-        e = s["energy"] / upright_energy(pl) if normalized else s["energy"]
+        e = s["energy"] / float(upright_energy(pl)) if normalized else s["energy"]
         ax.plot(s["t"], e, label=label, **style)
     single = params is not None and not isinstance(params, Mapping)
     if normalized:
@@ -295,7 +296,7 @@ def energy_plot(
         ax.set_ylabel("pendulum energy E / E_up [-]")
     else:
         if single:
-            ax.axhline(upright_energy(params), color="k", linestyle=":", linewidth=1.0, label="E_up = 2 m_p g l_1")
+            ax.axhline(float(upright_energy(params)), color="k", linestyle=":", linewidth=1.0, label="E_up = 2 m_p g l_1")
         ax.set_ylabel("pendulum energy E [J]")
     if e_ref is not None and not normalized:
         ax.axhline(e_ref, color="tab:red", linestyle="--", linewidth=1.0, label=f"E_ref = {e_ref:.4g} J")

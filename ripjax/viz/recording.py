@@ -55,7 +55,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from . import as_trajectory, energy, upright_energy, wrap
+from ..dynamics import wrap_angle
+from . import as_trajectory, energy_signals
 
 __all__ = [
     "TIMELINE",
@@ -123,7 +124,10 @@ def new_recording(path: str | Path, name: str, *, blueprint: bool = True, tune: 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     rid = str(uuid.uuid5(uuid.NAMESPACE_URL, f"ripjax:{name}"))
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=rid, send_properties=False)
+    # batch until the explicit flush: rerun's default flushes on a timer, so chunk
+    # boundaries (and the file) would depend on how long the logging took
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=rid, send_properties=False,
+                             batcher_config=rr.ChunkBatcherConfig.NEVER())  # fmt: skip
     rec.save(str(path), default_blueprint=_blueprint(tune) if blueprint else None)
     rec.send_recording_name(name)
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
@@ -192,6 +196,8 @@ def log_rollout(
     """
     rr = _rr()
     tr = as_trajectory(traj)
+    e, ref = energy_signals(params, tr.x, e_ref)
+    alpha_err = np.asarray(wrap_angle(tr.x[:, 2] - np.pi))
     g = _geometry(params)
     t = tr.t
     w = "world" if tag is None else f"world/{tag}"
@@ -247,12 +253,10 @@ def log_rollout(
     )
 
     # --- time series, full rate
-    e = energy(params, tr.x)
-    ref = upright_energy(params) if e_ref is None else float(e_ref)
     values = {
         "theta": tr.x[:, 0],
         "alpha": tr.x[:, 2],
-        "alpha_err": wrap(tr.x[:, 2] - np.pi),
+        "alpha_err": alpha_err,
         "theta_dot": tr.x[:, 1],
         "alpha_dot": tr.x[:, 3],
         "u": tr.u,
