@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import copy
 import math
-import tomllib
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -56,6 +55,7 @@ from .controllers.swingup import (
 )
 from .dynamics import upright_energy
 from .engine import RolloutConfig
+from .io import read_table
 from .params import PlantParams
 from .sensors import Sensor
 
@@ -234,13 +234,8 @@ def _number(where: str, v) -> float:
 
 
 def load_config(path: str | Path) -> dict:
-    path = Path(path)
-    try:
-        return tomllib.loads(path.read_text())
-    except OSError as e:
-        raise ConfigError(f"cannot read config file {str(path)!r}: {e.strerror}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    """The tables of a TOML loop configuration file (JSON with a ``.json`` suffix)."""
+    return read_table(path, "config", ConfigError)
 
 
 def config_to_toml(config: dict) -> str:

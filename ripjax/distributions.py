@@ -95,6 +95,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .io import read_table
 from .params import _RULES, FIELDS, PlantParams
 
 __all__ = [
@@ -519,16 +520,8 @@ def parse_dist(data: Mapping[str, Any], *, source: str = "distributions", _depth
 
 
 def load_dist(path: str | Path) -> DistSpec:
-    """Read and check a TOML distribution file."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise DistributionError(f"cannot read distribution file {str(path)!r}: {e.strerror}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise DistributionError(f"{path}: not valid TOML: {e}") from None
+    """Read and check a TOML distribution file (JSON with a ``.json`` suffix)."""
+    data = read_table(path, "distribution", DistributionError)
     return parse_dist(data, source=str(path))
 
 

@@ -1,6 +1,6 @@
 """Safe output files: atomic writes, output-path checks before any work, and the output
 folder guard (refuse a folder that holds another run, ``--overwrite``, a lock while a run
-writes it).
+writes it); and the one reader of TOML/JSON input files (:func:`read_table`).
 
 Every file ripjax writes goes through :func:`atomic_write_text`, :func:`atomic_write_bytes`
 or :func:`atomic_savez`: the content goes to a temporary file in the same folder, is
@@ -18,10 +18,11 @@ import io
 import json
 import os
 import tempfile
+import tomllib
 from pathlib import Path
 
 __all__ = ["OutputError", "atomic_write_text", "atomic_write_bytes", "atomic_savez", "check_output_file",
-           "OutputDir", "RUN_MARKER", "LOCK", "os_error_message"]  # fmt: skip
+           "OutputDir", "RUN_MARKER", "LOCK", "os_error_message", "read_table"]  # fmt: skip
 
 RUN_MARKER = ".ripjax-run"  # JSON {"kind": "tune"|"sweep"}: which command's output a folder holds
 LOCK = ".ripjax.lock"  # the pid of the process writing the folder
@@ -36,6 +37,29 @@ def os_error_message(e: OSError) -> str:
     name = e.filename if e.filename is not None else ""
     what = e.strerror or type(e).__name__
     return f"{str(name)!r}: {what}" if name != "" else str(what)
+
+
+def read_table(path: str | Path, what: str, error: type[ValueError], default: str = "toml") -> dict:
+    """The top-level table of the ``what`` file ``path``: JSON for ``.json``, TOML for ``.toml``,
+    ``default`` (``"toml"`` or ``"json"``) for any other suffix.
+
+    A missing/unreadable file, a syntax error (the parser's line and column) or a top level
+    that is not a table raise ``error`` with one line naming the file.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower().lstrip(".")
+    kind = suffix if suffix in ("toml", "json") else default
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise error(f"cannot read {what} file {str(path)!r}: {e.strerror}") from None
+    try:
+        data = tomllib.loads(text) if kind == "toml" else json.loads(text)
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as e:
+        raise error(f"{path}: not valid {kind.upper()}: {e}") from None
+    if not isinstance(data, dict):
+        raise error(f"{path}: expected a table of key = value at the top, got {type(data).__name__}")
+    return data
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:

@@ -53,11 +53,11 @@ smoothing, an offset moves the equilibrium, a delay is not a finite-dimensional 
 
 from __future__ import annotations
 
-import json
 import math
-import tomllib
 from pathlib import Path
 from typing import Any, Callable, Mapping, NamedTuple
+
+from .io import read_table
 
 __all__ = [
     "PlantParams",
@@ -202,20 +202,7 @@ def params_to_dict(p: PlantParams) -> dict[str, float]:
 
 def load_params(path: str | Path) -> PlantParams:
     """Read and validate a flat JSON (``.json``) or TOML (``.toml``) parameter file."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise ParamsError(f"cannot read parameter file {str(path)!r}: {e.strerror}") from None
-    try:
-        if path.suffix.lower() == ".toml":
-            data = tomllib.loads(text)
-        else:
-            data = json.loads(text)
-    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as e:
-        raise ParamsError(f"{path}: not valid {path.suffix.lstrip('.') or 'JSON'}: {e}") from None
-    if not isinstance(data, dict):
-        raise ParamsError(f"{path}: expected a flat table of field = number")
+    data = read_table(path, "parameter", ParamsError, default="json")
     return validate_params(data, source=str(path))
 
 

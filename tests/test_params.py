@@ -80,6 +80,18 @@ def test_bad_file(tmp_path):
         load_params(f)
     with pytest.raises(ParamsError, match="cannot read"):
         load_params(tmp_path / "missing.json")
+    # one reader for every input file: the syntax error's line and column, in one line
+    t = tmp_path / "p.toml"
+    t.write_text("m_p = 0.1\nl_p = = 2\n")
+    for path, kind in ((f, "JSON"), (t, "TOML")):
+        with pytest.raises(ParamsError) as e:
+            load_params(path)
+        msg = str(e.value)
+        assert msg.startswith(f"{path}: not valid {kind}") and "line" in msg and "\n" not in msg
+    assert "line 2" in msg
+    f.write_text("[1, 2]")
+    with pytest.raises(ParamsError, match="expected a table"):
+        load_params(f)
 
 
 def test_unknown_preset():
