@@ -331,6 +331,24 @@ def test_logistic_regression_recovers_coefficients(rng):
     assert logistic_regression(x, np.ones(20000)) is None
 
 
+def test_logistic_regression_is_the_penalized_optimum(rng):
+    """Against a general minimizer of the penalized negative log-likelihood (BFGS from
+    zero, its own gradient by finite differences), on data with separation too."""
+    from scipy.optimize import minimize
+
+    x = rng.normal(size=(400, 2))
+    for y in (rng.random(400) < 1 / (1 + np.exp(-(1.0 - 3.0 * x[:, 0]))), x[:, 1] > 0.2):
+        w, b = logistic_regression(x, y, l2=1.0)
+        a = np.hstack([np.ones((400, 1)), x])
+
+        def nll(beta):
+            z = a @ beta
+            return np.sum(np.logaddexp(0.0, z) - y * z) + 0.5 * np.sum(beta[1:] ** 2)
+
+        ref = minimize(nll, np.zeros(3), method="BFGS", options={"gtol": 1e-9}).x
+        np.testing.assert_allclose(np.r_[b, w], ref, atol=1e-5)
+
+
 def test_summary_json_has_no_non_finite_numbers(swept):
     def walk(o):
         if isinstance(o, dict):

@@ -79,28 +79,22 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 class _Bar:
-    """A one-line progress bar on stderr."""
+    """The progress bar on stderr: tqdm (in place on a terminal, a widget in a notebook,
+    plain updates in a log file), made at the first report so a resumed sweep starts at
+    its samples already done."""
 
-    def __init__(self, stream=None, width: int = 30):  # None: sys.stderr when the bar is made
-        self.stream, self.width = sys.stderr if stream is None else stream, width
-        self.tty = hasattr(stream, "isatty") and stream.isatty()
-        self.last = -1.0
+    def __init__(self):
+        self.bar = None
 
     def __call__(self, done: int, total: int, elapsed: float) -> None:
         check_interrupt()  # a Ctrl-C that Python swallowed (see ripjax.cli._common)
-        frac = done / total
-        if not self.tty and frac < 1 and frac - self.last < 0.1:
-            return  # a log file gets a line every 10 %
-        self.last = frac
-        k = int(round(frac * self.width))
-        rate = done / elapsed if elapsed > 0 else 0.0
-        eta = (total - done) / rate if rate > 0 else 0.0
-        line = (f"sweep [{'#' * k}{'.' * (self.width - k)}] {100 * frac:5.1f} %  {done}/{total}  "
-                f"{rate:,.0f} rollouts/s  ETA {eta:4.0f} s")  # fmt: skip
-        self.stream.write(("\r" + line) if self.tty else (line + "\n"))
-        if self.tty and done >= total:
-            self.stream.write("\n")
-        self.stream.flush()
+        if self.bar is None:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=total, initial=done, desc="sweep", unit=" rollouts", file=sys.stderr, unit_scale=True)
+        self.bar.update(done - self.bar.n)
+        if done >= total:
+            self.bar.close()
 
 
 def _no_bar(done: int, total: int, elapsed: float) -> None:

@@ -10,26 +10,22 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.optimize import root
+from scipy.special import expit
+from scipy.stats import binomtest
 
 __all__ = ["wilson", "LogHistogram", "mutual_information_bits", "logistic_regression"]
 
-Z95 = 1.959963984540054
 
-
-def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
-    r"""Wilson score interval of a binomial proportion ``k / n`` (95 % by default):
-
-    .. math:: \frac{\hat p + z^2/2n \pm z\sqrt{\hat p(1-\hat p)/n + z^2/4n^2}}{1 + z^2/n}.
-
-    ``(0, 1)`` when ``n = 0``.
+def wilson(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    r"""Wilson score interval of a binomial proportion ``k / n`` (95 % by default),
+    :math:`\frac{\hat p + z^2/2n \pm z\sqrt{\hat p(1-\hat p)/n + z^2/4n^2}}{1 + z^2/n}`, from
+    ``scipy.stats.binomtest(k, n).proportion_ci(method="wilson")``; ``(0, 1)`` when ``n = 0``.
     """
     if n <= 0:
         return (0.0, 1.0)
-    p = k / n
-    den = 1.0 + z * z / n
-    c = (p + z * z / (2 * n)) / den
-    h = z * math.sqrt(max(p * (1 - p) / n + z * z / (4 * n * n), 0.0)) / den
-    return (max(0.0, min(c - h, p)), min(1.0, max(c + h, p)))  # round-off: keep p inside
+    ci = binomtest(int(k), int(n)).proportion_ci(confidence_level=confidence, method="wilson")
+    return (float(ci.low), float(ci.high))
 
 
 class LogHistogram:
@@ -104,29 +100,31 @@ def mutual_information_bits(n_bin, k_bin) -> float:
 
 
 def logistic_regression(x, y, *, l2: float = 1.0, iters: int = 100) -> tuple[np.ndarray, float] | None:
-    r"""L2-penalized logistic regression ``P(y = 1) = sigmoid(b + x w)`` by Newton's method.
+    r"""L2-penalized logistic regression ``P(y = 1) = sigmoid(b + x w)``: the zero of the
+    gradient :math:`A^T(\sigma(A \beta) - y) + l_2 (0, w)` of the penalized negative
+    log-likelihood, :math:`A = [1, x]`, :math:`\beta = (b, w)`, by ``scipy.optimize.root``
+    (Levenberg-Marquardt with the exact Hessian as the Jacobian, at most ``iters`` steps).
 
     ``x``: (n, d) standardized features, ``y``: (n,) 0/1. The penalty ``l2 |w|^2 / 2``
     (not on ``b``) keeps the fit finite under separation. Returns ``(w, b)``, or None when
     ``y`` holds one class only.
     """
+    # root, not minimize: a minimizer compares cost values of size n and stops a few digits
+    # short of the optimum (measured: gradient 1e-8 with trust-exact vs 1e-13 here)
     x = np.asarray(x, np.float64)
     y = np.asarray(y, np.float64)
     if y.size == 0 or y.min() == y.max():
         return None
-    n, d = x.shape
-    a = np.hstack([np.ones((n, 1)), x])
-    w = np.zeros(d + 1)
-    w[0] = math.log(y.mean() / (1 - y.mean()))
-    pen = np.full(d + 1, l2)
+    a = np.hstack([np.ones((len(x), 1)), x])
+    pen = np.full(a.shape[1], l2)
     pen[0] = 0.0
-    for _ in range(iters):
-        z = np.clip(a @ w, -50, 50)
-        p = 1.0 / (1.0 + np.exp(-z))
-        g = a.T @ (p - y) + pen * w
-        hess = (a * (p * (1 - p))[:, None]).T @ a + np.diag(pen + 1e-12)
-        step = np.linalg.solve(hess, g)
-        w = w - step
-        if np.max(np.abs(step)) < 1e-10:
-            break
-    return w[1:], float(w[0])
+
+    def hess(beta):
+        p = expit(a @ beta)
+        return (a * (p * (1 - p))[:, None]).T @ a + np.diag(pen + 1e-12)
+
+    beta0 = np.zeros(a.shape[1])
+    beta0[0] = math.log(y.mean() / (1 - y.mean()))
+    beta = root(lambda v: a.T @ (expit(a @ v) - y) + pen * v, beta0, jac=hess, method="lm",
+                options={"xtol": 1e-14, "maxiter": iters}).x  # fmt: skip
+    return beta[1:], float(beta[0])
