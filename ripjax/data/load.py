@@ -30,7 +30,7 @@ from typing import Mapping
 import numpy as np
 
 from .formats import Table, detect_format, read_table
-from .log import SIGNALS, Log, LogError, _where, log_from_arrays
+from .log import SIGNALS, Log, LogError, _where, column_label, log_from_arrays
 
 __all__ = ["load_log"]
 
@@ -79,7 +79,7 @@ def _numeric(name: str, table: Table, col: str, field: str) -> np.ndarray:
     """The file's column ``col`` (for ripjax's ``field``) as float64, or a LogError naming
     the first cell that is not a number."""
     raw = table.columns[col]
-    label = f"column '{col}'" + ("" if col == field else f" ({field})")
+    label = column_label(col, field)
     if isinstance(raw, list):  # csv text cells
         try:
             return np.array(raw, dtype=np.float64)
@@ -181,9 +181,7 @@ def convert_table(
         if bad.any():
             row = int(np.argmax(bad))
             where = _where(row, table.lines)
-            col = names.get(field, field)
-            label = f"column '{col}'" + ("" if col == field else f" ({field})")
-            raise LogError(f"{name}: {label}, {where}: value {a[row]} is not finite")
+            raise LogError(f"{name}: {column_label(names.get(field, field), field)}, {where}: value {a[row]} is not finite")
 
     scale = _ANGLE_UNITS[angle_unit]
     theta = sign_theta * _unwrap(scale * arrays["theta"], wrapped)

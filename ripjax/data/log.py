@@ -111,6 +111,11 @@ def _where(row: int, lines: np.ndarray | None) -> str:
     return f"row {row}" + (f" (line {int(lines[row])})" if lines is not None and row < len(lines) else "")
 
 
+def column_label(col: str, field: str) -> str:
+    """``column 'COL'``, plus ``(FIELD)`` when the file's column has another name than ripjax's."""
+    return f"column '{col}'" + ("" if col == field else f" ({field})")
+
+
 def log_from_arrays(
     t,
     theta,
@@ -143,8 +148,7 @@ def log_from_arrays(
         arrays["alpha_dot"] = alpha_dot
 
     def col(key):
-        file_name = names.get(key, key)
-        return f"column '{file_name}'" + ("" if file_name == key else f" ({key})")
+        return column_label(names.get(key, key), key)
 
     out = {}
     for key, a in arrays.items():

@@ -169,11 +169,10 @@ def default_n_sub(ts: float, max_step: float = 1e-3) -> int:
 @functools.lru_cache(maxsize=32)
 def _programs(static: tuple, ts: float, n_sub: int):
     """Jitted residual/linearization functions for one (fields, scales, units, ts, n_sub)."""
-    fields, scale, unit = static
+    shape = FitSpace(*static, lower=(), upper=(), base=None)  # the z -> field map; the base per call
 
     def params_of(base, z):
-        vals = [jnp.exp(z[i]) if s == "log" else z[i] * u for i, (s, u) in enumerate(zip(scale, unit))]
-        return base._replace(**dict(zip(fields, vals)))
+        return shape._replace(base=base).params(z)
 
     def resid(base, z, x0, v, y, sigma):
         yhat = predict_segment(params_of(base, z), x0, v, ts, n_sub)
