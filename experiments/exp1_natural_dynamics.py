@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import ripjax
-from ripjax.controllers.open_loop import open_loop
+from ripjax.controllers import open_loop
 from ripjax.engine import RolloutConfig, delay_ctrl_every, rollout
 from ripjax.dynamics import pendulum_energy, upright_energy, wrap_angle
 from ripjax.viz import as_trajectory

@@ -34,13 +34,6 @@ LAYERS = [
     ("ripjax.env",),
     ("ripjax.cli",),
 ]
-# Known violations, each to be fixed where its module is owned; the test fails when one is
-# fixed and still listed, so the list only shrinks.
-KNOWN_SHADOWS = {
-    # the function open_loop (controllers/__init__.py) over controllers/open_loop.py; the
-    # controllers are outside the layout change (issue 12, part 1)
-    "ripjax.controllers.open_loop",
-}
 
 
 def _modules() -> dict[str, Path]:
@@ -217,6 +210,4 @@ def test_no_package_attribute_shadows_a_submodule():
                        cwd=ROOT, timeout=300)  # fmt: skip
     assert r.returncode == 0, r.stderr
     bad = dict(json.loads(r.stdout.strip().splitlines()[-1]))
-    new = {k: v for k, v in bad.items() if k not in KNOWN_SHADOWS}
-    assert not new, "package attributes shadow submodules:\n" + "\n".join(new.values())
-    assert KNOWN_SHADOWS <= set(bad), f"fixed, so drop from KNOWN_SHADOWS: {sorted(KNOWN_SHADOWS - set(bad))}"
+    assert not bad, "package attributes shadow submodules:\n" + "\n".join(bad.values())

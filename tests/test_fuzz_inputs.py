@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 import ripjax
 from ripjax.closed_loop import ConfigError, build, config_to_toml, default_config, load_config
 from ripjax.cli._common import split_run_table
-from ripjax.controllers.open_loop import parse_input_spec
+from ripjax.controllers.feedforward import parse_input_spec
 from ripjax.distributions import DistributionError, dist_preset_text, load_dist
 from ripjax.params import ParamsError, load_params, params_to_dict
 

@@ -60,7 +60,7 @@ def run(args) -> int:
     import numpy as np
 
     from ..closed_loop import config_to_toml, default_config, parse_name
-    from ..controllers.open_loop import parse_input_spec
+    from ..controllers import parse_input_spec
     from ..engine import RolloutConfig, delay_ctrl_every
     from ..io import OutputError, check_output_file
 
