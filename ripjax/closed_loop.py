@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import copy
 import math
-import tomllib
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -58,7 +57,9 @@ from .controllers.swingup import (
     pd_swingup,
     stall_acceleration,
 )
+from .dynamics import upright_energy
 from .engine import RolloutConfig
+from .io import read_table
 from .params import PlantParams
 from .sensors import Sensor
 
@@ -162,7 +163,7 @@ def default_config(model: PlantParams, name: str, preset_name: str | None = None
         q, r = list(np.diag(THESIS_Q)), 0.01
     else:
         q, r = [10.0, 0.0, 10.0, 0.0], (1.0 if preset_name == "rotpen" else 3.0)
-    e_up = 2.0 * model.m_p * model.g * model.l_1
+    e_up = upright_energy(model)
     a_max = 0.5 * stall_acceleration(model)
     full = {
         "timing": {"ctrl_dt": 2e-3},
@@ -251,13 +252,8 @@ def _number(where: str, v) -> float:
 
 
 def load_config(path: str | Path) -> dict:
-    path = Path(path)
-    try:
-        return tomllib.loads(path.read_text())
-    except OSError as e:
-        raise ConfigError(f"cannot read config file {str(path)!r}: {e.strerror}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    """The tables of a TOML loop configuration file (JSON with a ``.json`` suffix)."""
+    return read_table(path, "config", ConfigError)
 
 
 def config_to_toml(config: dict) -> str:

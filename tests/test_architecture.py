@@ -22,9 +22,10 @@ PACKAGES = ("ripjax", "tuning")
 # docs/architecture.md, lowest layer first. An entry is a module or package (with its
 # submodules); ``ripjax`` is the package face alone. Modules not listed are not checked.
 LAYERS = [
-    ("ripjax.params", "ripjax.fastmath", "ripjax.sensors", "ripjax.data", "ripjax.io", "ripjax.compile_cache"),
-    ("ripjax.dynamics", "ripjax.reference", "ripjax.distributions", "ripjax.viz"),
-    ("ripjax.integrate", "ripjax.linear", "ripjax.riccati"),
+    ("ripjax.io", "ripjax.compile_cache"),
+    ("ripjax.params", "ripjax.fastmath", "ripjax.sensors", "ripjax.data"),
+    ("ripjax.dynamics", "ripjax.reference", "ripjax.distributions"),
+    ("ripjax.integrate", "ripjax.linear", "ripjax.riccati", "ripjax.viz"),
     ("ripjax.controllers",),
     ("ripjax.engine",),
     ("ripjax.batch", "ripjax.closed_loop"),
@@ -33,13 +34,6 @@ LAYERS = [
     ("ripjax.env",),
     ("ripjax.cli",),
 ]
-# Known violations, each to be fixed where its module is owned; the test fails when one is
-# fixed and still listed, so the list only shrinks.
-KNOWN_SHADOWS = {
-    # the function open_loop (controllers/__init__.py) over controllers/open_loop.py; the
-    # controllers are outside the layout change (issue 12, part 1)
-    "ripjax.controllers.open_loop",
-}
 
 
 def _modules() -> dict[str, Path]:
@@ -154,7 +148,7 @@ def _entry(module: str):
 
 def test_every_import_goes_down_the_layers():
     graph = import_graph(_modules())
-    assert _entry("ripjax.cli.tune") == (len(LAYERS) - 1, "ripjax.cli") and _entry("ripjax.linear") == (2, "ripjax.linear")
+    assert _entry("ripjax.cli.tune") == (len(LAYERS) - 1, "ripjax.cli") and _entry("ripjax.linear") == (3, "ripjax.linear")
     bad = []
     for a, deps in sorted(graph.items()):
         for b in sorted(deps):
@@ -216,6 +210,4 @@ def test_no_package_attribute_shadows_a_submodule():
                        cwd=ROOT, timeout=300)  # fmt: skip
     assert r.returncode == 0, r.stderr
     bad = dict(json.loads(r.stdout.strip().splitlines()[-1]))
-    new = {k: v for k, v in bad.items() if k not in KNOWN_SHADOWS}
-    assert not new, "package attributes shadow submodules:\n" + "\n".join(new.values())
-    assert KNOWN_SHADOWS <= set(bad), f"fixed, so drop from KNOWN_SHADOWS: {sorted(KNOWN_SHADOWS - set(bad))}"
+    assert not bad, "package attributes shadow submodules:\n" + "\n".join(bad.values())
