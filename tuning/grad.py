@@ -34,7 +34,8 @@ The pendulum error :math:`|\mathrm{wrap}(\alpha - \pi)|` keeps its absolute valu
 wrap (their kinks and jumps have measure zero along a trajectory). The penalty for
 failure and divergence is piecewise constant in the gains (zero gradient almost
 everywhere): the surrogate objective is the weighted integral only (the same weights as
-the fitness), reduced over the scenarios as the fitness is (mean or CVaR). **Every
+the fitness; plus :math:`P_{fail} + P_{div}` for a candidate whose LQR/Kalman design
+failed, the Riccati solver's ``ok`` flag, as the fitness scores it), reduced over the scenarios as the fitness is (mean or CVaR). **Every
 reported candidate is scored with the exact controller and the full fitness**
 (penalties included): at the end of every chunk of steps all starts are scored exactly,
 and the best exactly-scored candidate seen so far is the tuner's answer.
@@ -270,7 +271,7 @@ def smooth_cost(problem: Problem, z, plant, x0, *, surrogate: Surrogate = Surrog
     dt = rc.dt
     plant = jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype), plant)
     x0 = jnp.asarray(x0, dtype)
-    gains = problem.gains(z)
+    gains, ok = problem.gains_ok(z)
     ctrl = smooth_controller(problem.loop.name, float(problem.plant.V_max), surrogate)
     sensor = problem.sensor
     key = jax.random.key(0) if key is None else key
@@ -337,7 +338,10 @@ def smooth_cost(problem: Problem, z, plant, x0, *, surrogate: Surrogate = Surrog
 
         c, _ = jax.lax.scan(run_segment, c0, jnp.arange(rc.n_ticks // seg))
     acc = dict(zip(("iae_alpha", "ise_alpha", "itae_alpha", "iae_theta", "ise_theta", "itae_theta", "u_energy"), c[2]))
-    return sum(w * acc[k] for k, w in weights.items())
+    # a failed LQR/Kalman design (the Riccati ``ok`` flag) costs the failure penalties on top,
+    # as in the exact fitness (its gains are finite, its derivatives zero)
+    pen = jnp.where(ok, 0.0, problem.cfg.p_fail + problem.cfg.p_div).astype(dtype)
+    return sum(w * acc[k] for k, w in weights.items()) + pen
 
 
 # ------------------------------------------------------------------ the optimizer
