@@ -41,8 +41,12 @@ def test_replay_reproduces_the_rollout(record, plant):
     np.testing.assert_allclose(u, rec["u"], rtol=0, atol=1e-12)
 
 
-def jax_outputs(kind, plant, rec):
-    loop = build(kind, plant, SENSOR, preset_name=PRESET)
+def _cfg(law=None):
+    return SENSOR if law is None else {**SENSOR, "l1": {"law": law}}
+
+
+def jax_outputs(kind, plant, rec, law=None):
+    loop = build(kind, plant, _cfg(law), preset_name=PRESET)
     rig = rig_loop(loop)
     return loop, replay(rig.controller, rig.gains, rec, plant.V_max)
 
@@ -78,6 +82,73 @@ def test_python_matches_jax(kind, record, plant, tmp_path):
     s = mod.init()
     u = np.array([mod.step(s, th, al) for th, al in rec["y"].tolist()])
     np.testing.assert_allclose(u, u_ref, rtol=1e-9, atol=1e-9)
+
+
+# ---- the L1-adaptive augmentation, on a 10 s closed-loop recording of its own rig loop
+
+L1_KINDS = [("l1-lqg", "gradient"), ("energy+l1-lqg", "gradient"), ("energy+l1-lqg", "pwc")]
+
+
+@pytest.fixture(scope="module")
+def l1_record(plant):
+    """10 s of the rig version of energy+l1-lqg (gradient law) from hanging, quantized encoders:
+    the L1 adapts once the supervisor hands over."""
+    loop = rig_loop(build("energy+l1-lqg", plant, SENSOR, preset_name=PRESET))
+    cfg = ripjax.RolloutConfig(duration=10.0, dt=1e-3, ctrl_every=2)
+    rec = record_observations(plant, loop, np.zeros(4), cfg, key=None)
+    assert abs(ripjax.wrap_angle(rec["x"][-1, 2] - np.pi)) < np.deg2rad(4)  # swung up and balanced
+    u = replay(loop.controller, loop.gains, rec, plant.V_max)
+    np.testing.assert_allclose(u, rec["u"], rtol=0, atol=1e-12)
+    return rec
+
+
+_L1_REF: dict = {}
+
+
+def _l1_ref(kind, law, plant, rec):
+    """The JAX controller's voltages (shared by the C and Python tests)."""
+    if (kind, law) not in _L1_REF:
+        loop, u_ref = jax_outputs(kind, plant, rec, law)
+        # the record exercises the adaptation: the L1 part of the voltage is not zero
+        base = jax_outputs(kind.replace("l1-lqg", "lqg"), plant, rec)[1]
+        assert np.max(np.abs(u_ref - base)) > 1e-3
+        _L1_REF[kind, law] = loop, u_ref
+    return _L1_REF[kind, law]
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler (cc)")
+@pytest.mark.parametrize("kind,law", L1_KINDS)
+def test_l1_c_matches_jax(kind, law, l1_record, plant, tmp_path):
+    loop, u_ref = _l1_ref(kind, law, plant, l1_record)
+    files = export_loop(loop, "c", tmp_path, name="ctrl", v_max=plant.V_max, driver=True)
+    exe = tmp_path / "drv"
+    r = subprocess.run(["cc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-O2", *[str(f) for f in files if f.suffix == ".c"],
+                        "-o", str(exe), "-lm"], capture_output=True, text=True)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    obs = tmp_path / "obs.txt"
+    obs.write_text("".join(f"{a!r} {b!r}\n" for a, b in l1_record["y"].tolist()))
+    subprocess.run([str(exe), str(obs), str(tmp_path / "u.txt")], check=True)
+    np.testing.assert_allclose(np.loadtxt(tmp_path / "u.txt"), u_ref, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("kind,law", L1_KINDS)
+def test_l1_python_and_matlab(kind, law, l1_record, plant, tmp_path):
+    loop, u_ref = _l1_ref(kind, law, plant, l1_record)
+    (path,) = export_loop(loop, "python", tmp_path, name="ctrl_l1", v_max=plant.V_max)
+    spec = importlib.util.spec_from_file_location("ctrl_l1", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    s = mod.init()
+    u = np.array([mod.step(s, th, al) for th, al in l1_record["y"].tolist()])
+    np.testing.assert_allclose(u, u_ref, rtol=1e-9, atol=1e-9)
+    (mpath,) = export_loop(loop, "matlab", tmp_path, name="ctrl_m", v_max=plant.V_max)
+    nums = matlab_numbers(mpath.read_text())
+    g = loop.gains["stab"] if "+" in kind else loop.gains
+    assert nums["ST_L1_K"] == float(g["k"]) and nums["ST_L1_SIGMA_MAX"] == float(g["sigma_max"])
+    assert nums.get("ST_L1_GAMMA") == (float(g["gamma"]) if law == "gradient" else None)  # the law's constants only
+    np.testing.assert_array_equal(nums["ST_L1_PHI"], np.asarray(g["Phi"]).reshape(-1))
+    np.testing.assert_array_equal(nums["ST_K"], np.asarray(g["lqg"]["K"]))
+    assert ("ST_L1_PWC_GAIN" in nums) == (law == "pwc")
 
 
 def matlab_numbers(text):
@@ -128,8 +199,6 @@ def test_matlab_is_plausible_and_holds_the_gains(kind, plant, tmp_path):
 
 
 def test_refusals(plant, tmp_path):
-    with pytest.raises(ExportError, match="L1-adaptive"):
-        export_loop(build("energy+l1-lqg", plant, preset_name=PRESET), "c", tmp_path, v_max=plant.V_max)
     loop = build("lqg", plant, preset_name=PRESET)
     with pytest.raises(ExportError, match="lang must be one of c, python, matlab"):
         export_loop(loop, "rust", tmp_path, v_max=plant.V_max)

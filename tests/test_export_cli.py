@@ -94,6 +94,15 @@ def test_export_of_a_config_toml_to_python_matches_jax(capsys, plant, tmp_path):
     np.testing.assert_allclose(u, u_ref, rtol=1e-9, atol=1e-9)
 
 
+def test_an_l1_config_exports(capsys, plant, tmp_path):
+    l1 = tmp_path / "l1.toml"
+    l1.write_text(config_to_toml(default_config(plant, "energy+l1-lqg", PRESET)))
+    rc, out, err = _run(capsys, "export", str(l1), "--controller", "energy+l1-lqg", "--preset", PRESET, "--lang",
+                        "python", "--name", "l1_py", "--out", str(tmp_path / "o"))  # fmt: skip
+    assert rc == 0, err
+    assert "ST_L1_GAMMA" in (tmp_path / "o" / "l1_py.py").read_text()
+
+
 def test_refusals_are_one_line(capsys, tune_run, plant, tmp_path):
     l1 = tmp_path / "l1.toml"
     l1.write_text(config_to_toml(default_config(plant, "l1-lqg", PRESET)))
@@ -108,7 +117,6 @@ def test_refusals_are_one_line(capsys, tune_run, plant, tmp_path):
         ([str(tune_run), "--lang", "rust"], ["--lang", "invalid choice", "'rust'"]),
         ([str(tune_run), "--lang", "c", "--controller", "lqr"], ["--controller", "tune run folder"]),
         ([str(l1), "--lang", "c"], ["--controller NAME is required"]),
-        ([str(l1), "--lang", "c", "--controller", "l1-lqg", "--preset", PRESET], ["L1-adaptive"]),
         ([str(tune_run), "--lang", "c", "--name", "my-ctrl"], ["name must be an identifier"]),
         ([str(tune_run / "result.json"), "--lang", "c"], ["expected a tune run folder or a loop config .toml"]),
     ]

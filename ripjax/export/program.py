@@ -4,12 +4,12 @@ A :class:`Program` is language-neutral: named constants (the gains, as float64 a
 state variables with their initial values, and a list of assignments ``target = expr``
 run once per sample. Expressions use ``+ - * /``, comparisons (as 0/1 numbers; a product
 is a logical and), numbers, locals, constants indexed ``NAME[i]`` (flat, row-major), state
-``S.name``, the inputs ``theta``/``alpha`` and the helpers ``sin cos fabs wrap clip sel sgn``
+``S.name``, the inputs ``theta``/``alpha`` and the helpers ``sin cos exp fabs wrap clip sel sgn``
 (``wrap(a)`` to ``[-pi, pi)``, ``sel(c, a, b)`` = ``c ? a : b``, ``sgn(0) = +1``). Every
 local is assigned once; the last statement assigns ``u``.
 
 Each builder follows its JAX controller step statement by statement (see
-:mod:`ripjax.controllers.lqg`, ``swingup``, ``supervisor``, :mod:`ripjax.export.rig`);
+:mod:`ripjax.controllers.lqg`, ``l1``, ``swingup``, ``supervisor``, :mod:`ripjax.export.rig`);
 the export tests run both over the same observations.
 """
 
@@ -77,7 +77,9 @@ def _lqr(prog: Program, g, x, p: str) -> str:
     return prog.let(f"{p.lower()}u", "-" + _dot(K, 0, 4, e))
 
 
-def _lqg(prog: Program, g, p: str) -> str:
+def _lqg_estimate(prog: Program, g, p: str) -> list[str]:
+    """The Kalman filter sample (:func:`ripjax.controllers.lqg.lqg_estimate`); returns the
+    locals holding the updated estimate (also stored in the state)."""
     l_ = p.lower()
     for nm in ("K", "Ad", "Bd", "C", "L"):
         prog.const(f"{p}{nm.upper()}", g[nm])
@@ -102,7 +104,75 @@ def _lqg(prog: Program, g, p: str) -> str:
     for i in range(4):
         prog.let(f"S.{l_}e{i}", eh[i])
     prog.let(f"S.{l_}started", "1.0")
-    return prog.let(f"{l_}u", "-" + _dot(p + "K", 0, 4, eh))
+    return eh
+
+
+def _lqg(prog: Program, g, p: str) -> str:
+    eh = _lqg_estimate(prog, g, p)
+    return prog.let(f"{p.lower()}u", "-" + _dot(p + "K", 0, 4, eh))
+
+
+def _l1(prog: Program, g, p: str, active: str) -> str:
+    """The L1-adaptive augmentation of LQG (:func:`ripjax.controllers.l1.l1_lqg_controller`),
+    statement by statement; the law (gradient or piecewise constant) is fixed at export.
+    ``active``: the expression of ``obs.active`` (1 without a supervisor)."""
+    l_ = p.lower()
+    pwc = bool(np.asarray(g["pwc"]))
+    for nm in ("Pb", "Phi", "Gd", "Ts", "gamma", "k", "omega_min", "omega_max", "theta_max", "sigma_max"):
+        prog.const(f"{p}L1_{nm.upper()}", g[nm])
+    if pwc:
+        prog.const(f"{p}L1_PWC_GAIN", g["pwc_gain"])
+        prog.const(f"{p}L1_B_PINV", g["b_pinv"])
+        prog.const(f"{p}L1_PHI_INT", g["Phi_int"])
+    c = f"{p}L1_"
+    prog.state.update({f"{l_}xp{i}": 0.0 for i in range(4)})
+    prog.state[f"{l_}omega"] = 1.0
+    if not pwc:
+        prog.state.update({f"{l_}th{i}": 0.0 for i in range(4)})
+    prog.state[f"{l_}sigma"] = 0.0
+    prog.state[f"{l_}uad"] = 0.0
+    prog.let(f"{l_}was", f"S.{l_}started")  # the estimate's started flag before this sample
+    x = _lqg_estimate(prog, g["lqg"], p)
+    for i in range(4):  # first sample: start the predictor on the estimate
+        prog.let(f"{l_}xp{i}", f"sel({l_}was, S.{l_}xp{i}, {x[i]})")
+        prog.let(f"{l_}xt{i}", f"{l_}xp{i} - {x[i]}")
+    xp, xt = [f"{l_}xp{i}" for i in range(4)], [f"{l_}xt{i}" for i in range(4)]
+    if pwc:
+        for i in range(4):
+            prog.let(f"{l_}sv{i}", _dot(c + "PWC_GAIN", i, 4, xt))
+        sv = [f"{l_}sv{i}" for i in range(4)]
+        prog.let(f"{l_}om", "1.0")
+        prog.let(f"{l_}sg", f"clip({_dot(c + 'B_PINV', 0, 4, sv)}, -{c}SIGMA_MAX, {c}SIGMA_MAX)")
+        prog.let(f"{l_}forcing", f"0.0 + {l_}sg")
+    else:
+        prog.let(f"{l_}s", "(" + " + ".join(f"{xt[i]} * {c}PB[{i}]" for i in range(4)) + ")")  # x_tilde^T P b
+        prog.let(f"{l_}om", f"clip(S.{l_}omega - {c}TS * {c}GAMMA * {l_}s * S.{l_}uad, {c}OMEGA_MIN, {c}OMEGA_MAX)")
+        for i in range(4):
+            prog.let(f"{l_}th{i}", f"clip(S.{l_}th{i} - {c}TS * {c}GAMMA * {l_}s * {x[i]}, -{c}THETA_MAX, {c}THETA_MAX)")
+        prog.let(f"{l_}sg", f"clip(S.{l_}sigma - {c}TS * {c}GAMMA * {l_}s, -{c}SIGMA_MAX, {c}SIGMA_MAX)")
+        prog.let(f"{l_}thx", "(" + " + ".join(f"{l_}th{i} * {x[i]}" for i in range(4)) + ")")
+        prog.let(f"{l_}forcing", f"{l_}thx + {l_}sg")
+    # the filter D(s) = 1/s with gain k, exact for omega held over the sample
+    prog.let(f"{l_}decay", f"exp(-{c}K * {l_}om * {c}TS)")
+    prog.let(f"{l_}uadn", f"{l_}decay * S.{l_}uad + (1.0 - {l_}decay) * (-{l_}forcing / {l_}om)")
+    for i in range(4):  # the predictor, exact ZOH
+        if pwc:
+            rhs = f"{_dot(c + 'PHI', i, 4, xp)} + {c}GD[{i}] * {l_}uadn + {_dot(c + 'PHI_INT', i, 4, sv)}"
+        else:
+            rhs = f"{_dot(c + 'PHI', i, 4, xp)} + {c}GD[{i}] * ({l_}om * {l_}uadn + {l_}thx + {l_}sg)"
+        prog.let(f"{l_}xpn{i}", rhs)
+    # not driving the plant: adaptation held at its initial values, predictor on the estimate
+    prog.let(f"{l_}act", active)
+    prog.let(f"S.{l_}omega", f"sel({l_}act, {l_}om, 1.0)")
+    if not pwc:
+        for i in range(4):
+            prog.let(f"S.{l_}th{i}", f"sel({l_}act, {l_}th{i}, 0.0)")
+    prog.let(f"S.{l_}sigma", f"sel({l_}act, {l_}sg, 0.0)")
+    prog.let(f"{l_}uad", f"sel({l_}act, {l_}uadn, 0.0)")
+    prog.let(f"S.{l_}uad", f"{l_}uad")
+    for i in range(4):
+        prog.let(f"S.{l_}xp{i}", f"sel({l_}act, {l_}xpn{i}, {x[i]})")
+    return prog.let(f"{l_}u", f"-{_dot(p + 'K', 0, 4, x)} + {l_}uad")
 
 
 def _energy_terms(prog, p, j_hat, mgl, x):
@@ -166,9 +236,11 @@ def _swing(prog, kind, g, x, p):
     return _ebpd(prog, g, x, p)
 
 
-def _stab(prog, kind, g, x, p):
+def _stab(prog, kind, g, x, p, active="1.0"):
     if kind == "lqr":
         return _lqr(prog, g, x, p)
+    if kind == "l1-lqg":
+        return _l1(prog, g, p, active)
     return _lqg(prog, g, p)
 
 
@@ -176,11 +248,6 @@ def build_program(loop: ClosedLoop, v_max: float, rig_gains=None) -> Program:
     """The program of ``loop`` (as wrapped by :func:`ripjax.export.rig.rig_loop`: ``rig_gains``
     are the wrapped gains, or None for a loop that reads only the angles)."""
     sw, st = parse_name(loop.name)
-    if st == "l1-lqg":
-        raise ExportError(
-            f"cannot export {loop.name!r}: the L1-adaptive augmentation is not exported yet "
-            "(exportable: lqr, lqg, energy, pd, ebpd and SWINGUP+lqr/lqg)"
-        )
     if not (np.isfinite(v_max) and v_max > 0):
         raise ExportError(f"v_max must be a finite number > 0 [V], got {v_max}")
     prog = Program(ts=float(loop.ctrl_dt), v_max=float(v_max))
@@ -205,7 +272,7 @@ def build_program(loop: ClosedLoop, v_max: float, rig_gains=None) -> Program:
         prog.let("sup_fallen", "(sup_err > SUP_ALPHA_RELEASE)")
         prog.let("sup_mode", "sel(S.mode == 0.0, sup_near, 1.0 - sup_fallen)")
         u_sw = _swing(prog, sw, gains["swing"], x, "SW_")
-        u_st = _stab(prog, st, gains["stab"], x, "ST_")
+        u_st = _stab(prog, st, gains["stab"], x, "ST_", "(sup_mode == 1.0)")
         prog.let("S.mode", "sup_mode")
         u = prog.let("sup_u", f"sel(sup_mode == 1.0, {u_st}, {u_sw})")
     prog.let("u", f"clip({u}, -V_MAX, V_MAX)")

@@ -11,8 +11,8 @@ velocities from a first-order filtered difference (a "dirty derivative"),
 
 per angle (``f_c`` the cutoff [Hz], ``T_s`` the controller sample time). The exported code
 (:mod:`ripjax.export`) is exactly this wrapped controller, so simulating ``rig_loop(loop)``
-in ripjax is simulating what the exported code does. Output-feedback LQG reads only
-``obs.y`` and ``obs.u_prev`` and is not wrapped.
+in ripjax is simulating what the exported code does. Output-feedback LQG (and its L1
+augmentation) reads only ``obs.y`` and ``obs.u_prev`` and is not wrapped.
 
 :func:`record_observations` runs a rollout and returns what the controller saw at every
 sample (measured angles, previous applied input) and what it applied; :func:`replay` runs
@@ -73,9 +73,10 @@ def with_velocity_estimate(inner: Controller) -> Controller:
 
 
 def reads_state(name: str) -> bool:
-    """Whether the closed loop ``name`` reads the full state (everything but plain ``lqg``)."""
+    """Whether the closed loop ``name`` reads the full state (everything but plain ``lqg``
+    and ``l1-lqg``, which read the angles and the previous input)."""
     sw, st = parse_name(name)
-    return not (sw is None and st == "lqg")
+    return not (sw is None and st in ("lqg", "l1-lqg"))
 
 
 def rig_loop(loop: ClosedLoop, cutoff_hz: float = DEFAULT_CUTOFF_HZ) -> ClosedLoop:
