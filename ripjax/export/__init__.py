@@ -57,8 +57,8 @@ def export_loop(loop: ClosedLoop, lang: str, out_dir, name: str = "ripjax_ctrl",
     ``cutoff_hz``: the velocity filter's cutoff (controllers that need velocities).
     ``driver`` (C only): also write ``NAME_driver.c``, which reads ``theta alpha`` lines
     from a file and writes one voltage per line. Returns the paths written.
-    Refuses (:class:`ExportError`, one line) an unknown language, a bad name, and the
-    L1-adaptive loops.
+    Refuses (:class:`ExportError`, one line) an unknown language, a bad name and a
+    non-finite ``v_max``.
     """
     if lang not in LANGUAGES:
         raise ExportError(f"lang must be one of {', '.join(LANGUAGES)}, got {lang!r}")
