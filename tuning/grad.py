@@ -34,7 +34,8 @@ The pendulum error :math:`|\mathrm{wrap}(\alpha - \pi)|` keeps its absolute valu
 wrap (their kinks and jumps have measure zero along a trajectory). The penalty for
 failure and divergence is piecewise constant in the gains (zero gradient almost
 everywhere): the surrogate objective is the weighted integral only (the same weights as
-the fitness), reduced over the scenarios as the fitness is (mean or CVaR). **Every
+the fitness; plus :math:`P_{fail} + P_{div}` for a candidate whose LQR/Kalman design
+failed, the Riccati solver's ``ok`` flag, as the fitness scores it), reduced over the scenarios as the fitness is (mean or CVaR). **Every
 reported candidate is scored with the exact controller and the full fitness**
 (penalties included): at the end of every chunk of steps all starts are scored exactly,
 and the best exactly-scored candidate seen so far is the tuner's answer.
@@ -77,8 +78,8 @@ import optax
 
 from ripjax.closed_loop import parse_name
 from ripjax.controllers.base import Controller, Observation
-from ripjax.controllers.swingup import _model, arm_acceleration_to_voltage, energy
-from ripjax.dynamics import wrap_angle
+from ripjax.controllers.swingup import arm_acceleration_to_voltage
+from ripjax.dynamics import pendulum_energy, upright_energy, wrap_angle
 from ripjax.engine import simulate
 from ripjax.integrate import delayed_input, rk4_step, state_from_tuple, state_to_tuple
 from ripjax.sensors import measure
@@ -183,11 +184,10 @@ def _swing_step(kind: str, s: Surrogate):
         if kind == "pd":
             return _pd_smooth(gains, x, 1.0, s)
         if kind == "ebpd":
-            e = energy(gains["j_hat"], gains["mgl"], x[2], x[3])
-            return _pd_smooth(gains, x, (gains["e_ref"] - e) / gains["e_up"], s)
-        p = _model(gains)
-        j_hat = p.J_p + p.m_p * p.l_1**2
-        e = energy(j_hat, p.m_p * p.g * p.l_1, x[2], x[3])
+            p = gains["model"]
+            return _pd_smooth(gains, x, (gains["e_ref"] - pendulum_energy(p, x)) / upright_energy(p), s)
+        p = gains["model"]
+        e = pendulum_energy(p, x)
         sgn = jnp.tanh(x[3] * jnp.cos(x[2]) / s.sign_eps)
         a = -gains["mu"] * (gains["e_ref"] - e) * sgn - gains["k_c"] * x[0] - gains["k_cd"] * x[1]
         a = soft_clip(a, gains["a_max"], s.saturation_sharpness)
@@ -233,7 +233,7 @@ def smooth_controller(name: str, v_max: float, surrogate: Surrogate = Surrogate(
     def step(gains, c: _SmoothSupState, obs, t):
         x = obs.x
         err = jnp.abs(wrap_angle(x[2] - jnp.pi))
-        e = energy(gains["j_hat"], gains["mgl"], x[2], x[3])
+        e = pendulum_energy(gains["model"], x)
         e_r = jnp.abs(gains["e_ref"])
         near = jax.nn.sigmoid((gains["alpha_switch"] - err) / s.mode_tau) * jax.nn.sigmoid(
             (gains["energy_frac"] * e_r - jnp.abs(gains["e_ref"] - e)) / (s.energy_tau * e_r)
@@ -268,18 +268,22 @@ def smooth_cost(problem: Problem, z, plant, x0, *, surrogate: Surrogate = Surrog
     The rollout of :func:`ripjax.engine.simulate` (RK4 at ``dt``, the controller every
     ``ctrl_every`` steps with a zero-order hold and the plant's input delay, the same
     divergence freeze, the trapezoidal integrals of :class:`~ripjax.engine.Metrics`) with
-    the surrogate controller, returning :math:`\\sum_k w_k m_k` (no penalty).
+    the surrogate controller, returning :math:`\\sum_k w_k m_k`, plus the failure penalties
+    when the LQR/Kalman design fails (the Riccati ``ok`` flag).
     Differentiable in ``z``. ``segment=None`` (forward mode) runs ``simulate`` itself;
     otherwise the same steps run in checkpointed segments of ``segment`` ticks, so that
     reverse mode's memory stays bounded (module docstring).
     """
-    gains = problem.gains(z)
+    gains, ok = problem.gains_ok(z)
+    # a failed LQR/Kalman design (the Riccati ``ok`` flag) costs the failure penalties on top,
+    # as in the exact fitness (its gains are finite, its derivatives zero)
+    pen = jnp.where(ok, 0.0, problem.cfg.p_fail + problem.cfg.p_div).astype(problem.dtype)
     ctrl = smooth_controller(problem.loop.name, float(problem.plant.V_max), surrogate)
     x0 = jnp.asarray(x0, problem.dtype)
     weights = problem.cfg.weights
     if segment is None:
         m = simulate(problem.rollout_cfg, ctrl, plant, gains, x0, key, problem.sensor).metrics
-        return sum(w * getattr(m, k) for k, w in weights)
+        return sum(w * getattr(m, k) for k, w in weights) + pen
     # Reverse mode: the engine's scan has no checkpointed segments (see the report of issue
     # 12 for the hook it would need); this is its step, for the integrals the cost uses.
     rc, dtype, dt, sensor = problem.rollout_cfg, problem.dtype, problem.rollout_cfg.dt, problem.sensor
@@ -331,7 +335,7 @@ def smooth_cost(problem: Problem, z, plant, x0, *, surrogate: Surrogate = Surrog
     c0 = (state_to_tuple(x0), ctrl.init(gains, x0), (zero,) * 7, jnp.asarray(jnp.inf, dtype), zero)
     c, _ = jax.lax.scan(run_segment, c0, jnp.arange(rc.n_ticks // seg))
     acc = dict(zip(("iae_alpha", "ise_alpha", "itae_alpha", "iae_theta", "ise_theta", "itae_theta", "u_energy"), c[2]))
-    return sum(w * acc[k] for k, w in weights)
+    return sum(w * acc[k] for k, w in weights) + pen
 
 
 # ------------------------------------------------------------------ the optimizer

@@ -26,7 +26,7 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-from ..dynamics import pendulum_energy, pivot_inertia, upright_energy, wrap_angle
+from ..dynamics import pendulum_energy, upright_energy, wrap_angle
 from ..params import PlantParams
 from .base import Controller
 from .swingup import nominal_model
@@ -68,9 +68,6 @@ def supervisor_gains(
         "energy_frac": jnp.asarray(energy_frac),
         "e_ref": jnp.asarray(e_up if e_ref is None else e_ref),
         "model": nominal_model(model),
-        # tuning/grad.py's surrogate still reads these two; drop them with it
-        "j_hat": jnp.asarray(pivot_inertia(model)),
-        "mgl": jnp.asarray(model.m_p * model.g * model.l_1),
     }
 
 

@@ -65,7 +65,6 @@ from ..params import PlantParams
 from .base import Controller
 
 __all__ = [
-    "energy",
     "energy_acceleration",
     "energy_gains",
     "energy_swingup",
@@ -84,12 +83,6 @@ THESIS_PD = {"kp_theta": 100.0, "kd_theta": 2.5, "kp_alpha": 0.2, "kd_alpha": 0.
 
 def _sgn(v):
     return jnp.where(v >= 0, 1.0, -1.0)
-
-
-def energy(j_hat, mgl, alpha, alpha_dot):
-    """Deprecated: :func:`ripjax.dynamics.pendulum_energy` (kept while ``tuning/grad.py`` imports it)."""
-    _, c = sincos(alpha)
-    return 0.5 * j_hat * alpha_dot**2 + mgl * (1.0 - c)
 
 
 def energy_acceleration(e, e_ref, alpha, alpha_dot, mu, a_max):
@@ -130,10 +123,6 @@ def energy_gains(model: PlantParams, *, mu=None, a_max=None, e_ref=None, k_c=0.0
 def nominal_model(model: PlantParams) -> PlantParams:
     """``model`` as the float64 ``PlantParams`` pytree that the controllers' gains carry."""
     return PlantParams(*(jnp.asarray(v, dtype=jnp.float64) for v in model))
-
-
-def _model(gains) -> PlantParams:  # kept while tuning/grad.py imports it
-    return gains["model"]
 
 
 def arm_acceleration_to_voltage(p: PlantParams, x, a):
@@ -197,8 +186,6 @@ def ebpd_gains(model: PlantParams, *, e_ref=None, **pd) -> dict:
     g = pd_gains(**pd)
     e_up = upright_energy(model)
     g.update(e_ref=jnp.asarray(e_up if e_ref is None else e_ref), model=nominal_model(model))
-    # tuning/grad.py's surrogate still reads these three; drop them with it
-    g.update(e_up=jnp.asarray(e_up), j_hat=jnp.asarray(pivot_inertia(model)), mgl=jnp.asarray(model.m_p * model.g * model.l_1))
     return g
 
 
