@@ -29,7 +29,6 @@ import argparse
 import contextlib
 import io
 import json
-import os
 import platform
 import sys
 import tempfile

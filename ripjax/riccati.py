@@ -188,7 +188,6 @@ def spectral_radius(M, squarings: int = 40):
     Exact up to a factor :math:`c^{2^{-m}}` (``c`` the conditioning of ``M``'s
     eigenvectors): relative error below 1e-10 for ``m = 40`` unless ``c`` exceeds ~1e50.
     """
-    n = M.shape[-1]
     tiny = jnp.finfo(M.dtype).tiny
 
     def body(c, _):

@@ -18,7 +18,6 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from ripjax.cli import main
 
