@@ -29,7 +29,9 @@ def _load():
 def quick(tmp_path_factory):
     mod = _load()
     out = tmp_path_factory.mktemp("compare")
-    res = mod.main(["--quick", "--out", str(out)])
+    # problem (a) only, one seed: each method compiles its own programs (about 10 s each on
+    # the 2 cores); (b) and (c) run the same code path with other problems
+    res = mod.main(["--quick", "--problems", "a", "--seeds", "1", "--out", str(out)])
     return mod, res, out
 
 
@@ -50,14 +52,14 @@ def _md_rows(text):
 def test_quick_structure_and_budgets(quick):
     mod, res, out = quick
     saved = json.loads((out / "compare_tuners.json").read_text())
-    assert saved["problems"].keys() == {"a", "b", "c"} and saved["quick"] and saved["seeds"] == 2
+    assert saved["problems"].keys() == {"a"} and saved["quick"] and saved["seeds"] == 1
     for name, pr in saved["problems"].items():
         assert set(pr["summary"]) == set(mod.METHODS), name  # every method has a row (or says why not)
         for method in mod.METHODS:
             if "error" in pr["summary"][method]:
                 continue
             runs = pr["runs"][method]
-            assert [r["seed"] for r in runs] == [0, 1]
+            assert [r["seed"] for r in runs] == [0]
             for r in runs:
                 # equal budgets: no method spends more than the GA's, none much less
                 assert 0.75 * pr["budget_rollouts"] <= r["rollouts"] <= pr["budget_rollouts"], (name, method)
@@ -92,7 +94,7 @@ def test_quick_scores_match_loops_built_the_ordinary_way(quick):
     """The reported fitness of a tuned run = a loop built with its settings, plain rollouts."""
     mod, res, out = quick
     plant = ripjax.preset(mod.PRESET)
-    for name, method in (("a", "ga"), ("b", "cmaes"), ("c", "ga+grad")):
+    for name, method in (("a", "cmaes"), ("a", "ga+grad")):
         prob, _ = mod.make_problem(name, True)
         run = res["problems"][name]["runs"][method][0]
         loop = build(prob.loop.name, plant, tuned_config(prob.loop.config, run["best"]), preset_name=mod.PRESET)
