@@ -21,11 +21,15 @@ heteroclinic orbit), ``exp1_<preset>_energy.png``, each with its ``.csv``;
 ``exp1_natural_dynamics.md`` (table) and ``.json``.
 
 Run: ``python experiments/exp1_natural_dynamics.py`` (about 15 s on 2 cores).
+``--quick --out DIR``: ``qube2`` only (its 10 s runs and figures), compared with the
+committed numbers (what the test suite runs).
 """
 
 from __future__ import annotations
 
+import argparse
 import time
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -35,7 +39,7 @@ from ripjax.controllers.open_loop import open_loop
 from ripjax.engine import RolloutConfig, delay_ctrl_every, rollout
 from ripjax.viz import as_trajectory, energy, upright_energy, wrap
 from ripjax.viz import figures as F
-from _results import OUT, write_results  # experiments/_results.py
+from _results import add_quick_args, out_dir, report, write_results  # experiments/_results.py
 
 TILT = np.deg2rad(15.66)
 X0 = [0.0, 0.0, np.pi + TILT, 0.0]
@@ -106,37 +110,42 @@ def hanging_modes(p) -> dict:
     return out
 
 
-def main() -> int:
+def main(argv=None) -> int:
+    args = add_quick_args(argparse.ArgumentParser(description=__doc__.splitlines()[0])).parse_args(argv)
+    out = out_dir(args)
     t_start = time.perf_counter()
-    OUT.mkdir(parents=True, exist_ok=True)
-    results = {}
-    for name in PRESETS:
-        p = ripjax.preset(name)
-        runs = {label: simulate(p, DURATIONS[name], *case) for label, case in CASES.items()}
-        title = f"{name}: natural dynamics from 15.66° past upright (thesis Figs. 7.2–7.6)"
-        F.plot_panels(
-            [
-                {"runs": runs, "signal": "alpha", "styles": STYLES, "title": "pendulum angle (Fig. 7.2)"},
-                {"runs": runs, "signal": "theta", "styles": STYLES, "title": "arm angle (Fig. 7.3)", "legend": False},
-                {"runs": runs, "signal": "alpha_dot", "styles": STYLES, "title": "pendulum rate (Figs. 7.4, 7.6)",
-                 "legend": False},
-                {"runs": runs, "signal": "theta_dot", "styles": STYLES, "title": "arm rate (Fig. 7.5)", "legend": False},
-            ],
-            OUT / f"exp1_{name}_responses",
-            title=title,
-            ncols=2,
-        )  # fmt: skip
-        F.phase_portrait(runs, p, OUT / f"exp1_{name}_phase", styles=STYLES,
-                         title=f"{name}: phase portrait of the free pendulum")  # fmt: skip
-        F.energy_plot(runs, p, OUT / f"exp1_{name}_energy", styles=STYLES, normalized=True,
-                      title=f"{name}: pendulum energy (E_up = {upright_energy(p):.4g} J)")  # fmt: skip
-        results[name] = {"hanging_linearization": hanging_modes(p),
-                         "runs": {label: measures(p, tr) for label, tr in runs.items()}}  # fmt: skip
-    wall = time.perf_counter() - t_start
-    results["wall_s"] = wall
-    write_results("exp1_natural_dynamics", results, table(results))
-    print(f"experiment 1 done in {wall:.1f} s")
+    results = {name: run(name, out) for name in (("qube2",) if args.quick else PRESETS)}
+    results["wall_s"] = time.perf_counter() - t_start
+    write_results("exp1_natural_dynamics", results, table(results), out)
+    if args.quick:
+        return report("exp1_natural_dynamics", results)
+    print(f"experiment 1 done in {results['wall_s']:.1f} s")
     return 0
+
+
+def run(name: str, out: Path) -> dict:
+    """The three free responses of preset ``name``: figures under ``out``, measures."""
+    p = ripjax.preset(name)
+    runs = {label: simulate(p, DURATIONS[name], *case) for label, case in CASES.items()}
+    title = f"{name}: natural dynamics from 15.66° past upright (thesis Figs. 7.2–7.6)"
+    F.plot_panels(
+        [
+            {"runs": runs, "signal": "alpha", "styles": STYLES, "title": "pendulum angle (Fig. 7.2)"},
+            {"runs": runs, "signal": "theta", "styles": STYLES, "title": "arm angle (Fig. 7.3)", "legend": False},
+            {"runs": runs, "signal": "alpha_dot", "styles": STYLES, "title": "pendulum rate (Figs. 7.4, 7.6)",
+             "legend": False},
+            {"runs": runs, "signal": "theta_dot", "styles": STYLES, "title": "arm rate (Fig. 7.5)", "legend": False},
+        ],
+        out / f"exp1_{name}_responses",
+        title=title,
+        ncols=2,
+    )  # fmt: skip
+    F.phase_portrait(runs, p, out / f"exp1_{name}_phase", styles=STYLES,
+                     title=f"{name}: phase portrait of the free pendulum")  # fmt: skip
+    F.energy_plot(runs, p, out / f"exp1_{name}_energy", styles=STYLES, normalized=True,
+                  title=f"{name}: pendulum energy (E_up = {upright_energy(p):.4g} J)")  # fmt: skip
+    return {"hanging_linearization": hanging_modes(p),
+            "runs": {label: measures(p, tr) for label, tr in runs.items()}}  # fmt: skip
 
 
 def _f(v, fmt="{:.3g}"):
@@ -152,7 +161,7 @@ def table(results: dict) -> str:
         "`experiments/exp1_natural_dynamics.py`. Angles from hanging; E_up = 2 m_p g l_1.",
         "",
     ]
-    for name in PRESETS:
+    for name in (n for n in PRESETS if n in results):
         h = results[name]["hanging_linearization"]
         mode = (f"pendulum mode ω_n = {h['natural_freq_rad_s']:.3g} rad/s, ζ = {h['damping_ratio']:.3g}"
                 if h["oscillatory"] else "no oscillatory mode: all hanging eigenvalues real (overdamped)")  # fmt: skip

@@ -22,13 +22,16 @@ Outputs (``docs/results/``): ``exp2_<preset>_responses.png`` (Figs. 7.8-7.11),
 ``exp2_<preset>_l1_estimates.png``, ``exp2_<preset>_success_map.png`` (from the grid),
 each with its ``.csv``; ``exp2_alqg_vs_lqg.md`` (table) and ``.json``.
 
-Run: ``python experiments/exp2_alqg_vs_lqg.py`` (about 40 s on 2 cores).
+Run: ``python experiments/exp2_alqg_vs_lqg.py`` (about 40 s on 2 cores). ``--quick --out
+DIR``: ``rotpen`` only, compared with the committed numbers (what the test suite runs).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -38,7 +41,7 @@ import ripjax
 from ripjax.closed_loop import build
 from ripjax.batch import rollout_batch
 from ripjax.viz import figures as F
-from _results import OUT, write_results  # experiments/_results.py
+from _results import OUT, add_quick_args, out_dir, report, write_results  # experiments/_results.py
 
 TILT = np.deg2rad(15.66)
 SENSOR = {"noise_std": [1e-3, 1e-3], "counts_per_rev": 2048.0}
@@ -62,7 +65,7 @@ def plants(p: ripjax.PlantParams, masses: dict):
     return batch, mp, ma
 
 
-def run(preset: str) -> dict:
+def run(preset: str, fig_dir: Path = OUT) -> dict:
     p = ripjax.preset(preset)
     masses = MASSES[preset]
     batch, mp, ma = plants(p, masses)
@@ -85,7 +88,7 @@ def run(preset: str) -> dict:
                 "theta_max_deg": float(np.rad2deg(m.theta_max[i])), "u_max": float(m.u_max[i]),
             })  # fmt: skip
         out["loops"][label] = rows
-    figures(preset, p, masses, mp, ma, trajs)
+    figures(preset, p, masses, mp, ma, trajs, fig_dir)
     return out
 
 
@@ -93,7 +96,7 @@ def _one(tr, i):
     return {"t": tr.t[i], "x": tr.x[i], "u": tr.u[i], "extra": {k: v[i] for k, v in tr.extra.items()}}
 
 
-def figures(preset, p, masses, mp, ma, trajs):
+def figures(preset, p, masses, mp, ma, trajs, out: Path):
     k = len(masses["m_p"])
     sets = {
         "pendulum": [(i, f"m_p = {mp[i]:.3g} kg") for i in range(k)],
@@ -114,16 +117,16 @@ def figures(preset, p, masses, mp, ma, trajs):
                        "legend_loc": "upper right", "legend_fontsize": 6.5,
                        "title": f"arm, 4 {which} masses at {fixed} (Fig. {fig_t}); runs that fall leave the scale"})  # fmt: skip
     # row-major 2 columns: (pend alpha, pend theta), (arm alpha, arm theta)
-    F.plot_panels(panels, OUT / f"exp2_{preset}_responses", ncols=2, band_deg=4.0, row_height=3.2,
+    F.plot_panels(panels, out / f"exp2_{preset}_responses", ncols=2, band_deg=4.0, row_height=3.2,
                   title=f"{preset}: LQG (dashed) vs L1-LQG (solid) from a 15.66° tilt, noisy encoders")  # fmt: skip
     runs = {lab: _one(trajs["L1-LQG"], i) for i, lab in sets["pendulum"] + sets["arm"]}
     styles = {lab: {"color": COLORS[c % 4], "linestyle": "-" if c < 4 else ":"} for c, (_, lab) in
               enumerate(sets["pendulum"] + sets["arm"])}  # fmt: skip
-    F.time_responses(runs, OUT / f"exp2_{preset}_l1_estimates", signals=("omega_hat", "sigma_hat", "u_ad"),
+    F.time_responses(runs, out / f"exp2_{preset}_l1_estimates", signals=("omega_hat", "sigma_hat", "u_ad"),
                      styles=styles, title=f"{preset}: L1-LQG estimates (solid: pendulum masses, dotted: arm masses)")  # fmt: skip
 
 
-def success_maps() -> dict:
+def success_maps(out: Path) -> dict:
     """Success maps of the committed grid (``l1_vs_lqg_masses.json``), if present."""
     f = OUT / "l1_vs_lqg_masses.json"
     if not f.is_file():
@@ -140,7 +143,7 @@ def success_maps() -> dict:
             xs, ys = np.unique(ma), np.unique(mp)
             z = np.array([[ok[(ma == a) & (mp == b)].mean() for a in xs] for b in ys])
             name = f"exp2_{preset}_success_map_{'lqg' if label == 'LQG' else 'l1lqg'}"
-            F.success_map(xs, ys, z, OUT / name, xlabel="arm mass m_a [kg]", ylabel="pendulum mass m_p [kg]",
+            F.success_map(xs, ys, z, out / name, xlabel="arm mass m_a [kg]", ylabel="pendulum mass m_p [kg]",
                           zlabel="share of ±15.66° tilts balanced", marker=(float(p.m_a), float(p.m_p)),
                           title=f"{preset}, {label}: balanced from ±15.66° (grid of l1_vs_lqg_masses.py)")  # fmt: skip
             out[f"{preset} {label}"] = f"{name}.png ({res[key]['success_rate']:.1%} of {res[key]['n']})"
@@ -183,13 +186,16 @@ def table(results: dict, maps: dict) -> str:
     return "\n".join(lines)
 
 
-def main() -> int:
+def main(argv=None) -> int:
+    args = add_quick_args(argparse.ArgumentParser(description=__doc__.splitlines()[0])).parse_args(argv)
+    out = out_dir(args)
     t0 = time.perf_counter()
-    OUT.mkdir(parents=True, exist_ok=True)
-    results = {preset: run(preset) for preset in MASSES}
-    maps = success_maps()
+    results = {preset: run(preset, out) for preset in (("rotpen",) if args.quick else MASSES)}
+    maps = {} if args.quick else success_maps(out)
     results["wall_s"] = time.perf_counter() - t0
-    write_results("exp2_alqg_vs_lqg", results, table(results, maps))
+    write_results("exp2_alqg_vs_lqg", results, table(results, maps), out)
+    if args.quick:
+        return report("exp2_alqg_vs_lqg", results)
     print(f"experiment 2 done in {results['wall_s']:.1f} s")
     return 0
 

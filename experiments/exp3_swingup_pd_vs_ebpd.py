@@ -29,7 +29,8 @@ theta, alpha, theta_dot, alpha_dot), ``exp3_<preset>_phase.png`` (with the heter
 orbit), each with its ``.csv``; ``exp3_swingup_pd_vs_ebpd.md`` (table) and ``.json``.
 
 Run: ``python experiments/exp3_swingup_pd_vs_ebpd.py [--gains FILE.json]`` (about 40 s
-on 2 cores).
+on 2 cores). ``--quick --out DIR``: the PD swing-up on ``rotpen`` only (no figures),
+compared with the committed numbers (what the test suite runs).
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ from ripjax.controllers.swingup import THESIS_PD
 from ripjax.engine import rollout
 from ripjax.viz import as_trajectory, energy, upright_energy, wrap
 from ripjax.viz import figures as F
-from _results import OUT, write_results  # experiments/_results.py
+from _results import OUT, add_quick_args, out_dir, report, write_results  # experiments/_results.py
 
 ROOT = Path(__file__).resolve().parent.parent
 PRESETS = ("rotpen", "qube2")
@@ -132,14 +133,14 @@ def measures(p, res, tr) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = add_quick_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--gains", default=None, metavar="FILE.json", help="PD gains to use instead of the thesis's")
     args = ap.parse_args(argv)
+    out = out_dir(args)
     t0 = time.perf_counter()
-    OUT.mkdir(parents=True, exist_ok=True)
     tuned, tuned_source, tuned_for = find_gains(args.gains)
     results = {"gains": {}, "gains_source": {}, "presets": {}}
-    for preset in PRESETS:
+    for preset in ("rotpen",) if args.quick else PRESETS:
         p = ripjax.preset(preset)
         if tuned_for in (None, preset):
             gains, source = tuned, tuned_source
@@ -148,10 +149,14 @@ def main(argv=None) -> int:
         results["gains"][preset], results["gains_source"][preset] = gains, source
         runs, rows = {}, {}
         for label, cl in loops(p, preset, gains).items():
+            if args.quick and label != "PD":
+                continue
             res, tr = simulate(p, cl)
             runs[label] = tr
             rows[label] = measures(p, res, tr)
         results["presets"][preset] = rows
+        if args.quick:
+            continue
         F.plot_panels(
             [
                 {"runs": runs, "signal": "energy", "styles": STYLES, "title": "pendulum energy (Fig. 7.12)"},
@@ -164,17 +169,19 @@ def main(argv=None) -> int:
                  "title": "pendulum rate (Figs. 7.19, 7.20)"},
                 {"runs": runs, "signal": "u", "styles": STYLES, "legend": False, "title": "motor voltage"},
             ],
-            OUT / f"exp3_{preset}_responses",
+            out / f"exp3_{preset}_responses",
             params=p,
             ncols=2,
             row_height=2.6,
             title=f"{preset}: PD vs energy-based PD swing-up (+LQG), PD gains: "
                   f"{'thesis' if source.startswith('the thesis') else 'tuned'}",
         )  # fmt: skip
-        F.phase_portrait(runs, p, OUT / f"exp3_{preset}_phase", styles=STYLES,
+        F.phase_portrait(runs, p, out / f"exp3_{preset}_phase", styles=STYLES,
                          title=f"{preset}: swing-up phase portraits, 10 s from α = 15.66°")  # fmt: skip
     results["wall_s"] = time.perf_counter() - t0
-    write_results("exp3_swingup_pd_vs_ebpd", results, table(results))
+    write_results("exp3_swingup_pd_vs_ebpd", results, table(results), out)
+    if args.quick:
+        return report("exp3_swingup_pd_vs_ebpd", results)
     print(f"experiment 3 done in {results['wall_s']:.1f} s")
     return 0
 

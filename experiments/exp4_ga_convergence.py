@@ -20,11 +20,16 @@ Outputs (``docs/results/``): ``exp4_<preset>_ga.png`` (Fig. 7.21) and ``.csv``,
 ``exp4_<preset>_best.png`` (the best candidate's rollout) and ``.csv``,
 ``exp4_ga_convergence.md`` (table) and ``.json`` (each run's ``tune`` result).
 
-Run: ``python experiments/exp4_ga_convergence.py`` (about 30 s on 2 cores).
+Run: ``python experiments/exp4_ga_convergence.py`` (about 30 s on 2 cores). ``--quick --out
+DIR`` (what the test suite runs): on ``qube2``, the first 2 generations of the same GA
+(the committed history's first entries) and the committed best candidate's exact metrics,
+recomputed by a plain ``rollout`` of a loop built with its gains; compared with the
+committed numbers.
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 from pathlib import Path
@@ -39,7 +44,7 @@ from ripjax.closed_loop import build  # noqa: E402
 from ripjax.engine import rollout  # noqa: E402
 from ripjax.viz import figures as F  # noqa: E402
 from tuning import FitnessConfig, GAConfig, Problem, space_preset, tune  # noqa: E402
-from _results import OUT, write_results  # noqa: E402  (experiments/_results.py)
+from _results import add_quick_args, committed, out_dir, report, write_results  # noqa: E402  (experiments/_results.py)
 
 PRESETS = ("rotpen", "qube2")
 CONTROLLER = "pd+lqr"
@@ -48,34 +53,61 @@ GA = GAConfig(pop_size=30, generations=20)
 SEED = 0
 
 
-def run(preset: str) -> dict:
+def best_rollout(preset: str, best: dict, fit: FitnessConfig):
+    """A plain rollout of the loop built with the candidate ``best`` (``{"pd.kp_theta": ...}``)."""
+    p = ripjax.preset(preset)
+    table = CONTROLLER.split("+")[0]
+    gains = {k.split(".", 1)[1]: v for k, v in best.items() if k.startswith(f"{table}.")}
+    loop = build(CONTROLLER, p, {table: gains}, preset_name=preset)
+    cfg = loop.rollout_config(fit.duration, dt=fit.dt, save_every=1)
+    return rollout(p, loop.controller, loop.gains, jnp.asarray(fit.x0, jnp.float64), cfg)
+
+
+def run(preset: str, out, ga: GAConfig = GA) -> dict:
     p = ripjax.preset(preset)
     loop = build(CONTROLLER, p, preset_name=preset)
     fit = FitnessConfig()
     problem = Problem(loop, space_preset("thesis", CONTROLLER), p, fit, preset_name=preset)
-    result = tune(problem, ga=GA, seed=SEED)
-    # the best candidate's rollout, for the figure
-    table = CONTROLLER.split("+")[0]
-    gains = {k.split(".", 1)[1]: v for k, v in result["best"].items() if k.startswith(f"{table}.")}
-    best = build(CONTROLLER, p, {table: gains}, preset_name=preset)
-    cfg = best.rollout_config(fit.duration, dt=fit.dt, save_every=1)
-    res = rollout(p, best.controller, best.gains, jnp.asarray(fit.x0, jnp.float64), cfg)
+    result = tune(problem, ga=ga, seed=SEED)
+    if ga != GA:
+        return result
+    res = best_rollout(preset, result["best"], fit)  # for the figure
     h = result["history"]
-    F.ga_convergence(h["best"], h["mean"], OUT / f"exp4_{preset}_ga", thesis_best=THESIS_BEST, thesis_mean=THESIS_MEAN,
+    F.ga_convergence(h["best"], h["mean"], out / f"exp4_{preset}_ga", thesis_best=THESIS_BEST, thesis_mean=THESIS_MEAN,
                      title=f"{preset}, {CONTROLLER}: GA on the thesis's space, population 30 (thesis Fig. 7.21)",
                      ylabel="fitness: IAE α [rad s] + π T if not upright")  # fmt: skip
     label = ", ".join(f"{k.split('.', 1)[1]} = {v:.3g}" for k, v in result["best"].items())
-    F.time_responses({f"best: {label}": res}, OUT / f"exp4_{preset}_best", signals=("alpha", "theta", "u"),
+    F.time_responses({f"best: {label}": res}, out / f"exp4_{preset}_best", signals=("alpha", "theta", "u"),
                      title=f"{preset}: rollout of the GA's best candidate (fitness {result['best_fitness']:.4g})")  # fmt: skip
     return result
 
 
-def main() -> int:
+def quick(out) -> int:
+    """The committed run's first generations and its best candidate's metrics, recomputed."""
+    preset, gens = "qube2", 2
+    saved = committed("exp4_ga_convergence")["runs"][preset]
+    r = run(preset, out, GAConfig(pop_size=GA.pop_size, generations=gens))
+    m = best_rollout(preset, saved["best"], FitnessConfig()).metrics
+    # the mutation scale shrinks over a run's G generations (MATLAB's shrink: generation g
+    # mutates with 1 - g/G), so a shorter run equals the full one up to its generation 1
+    h = {k: r["history"][k][:gens] for k in ("best", "mean")}
+    fresh = {"history": h, "best_exact": {
+        "iae_alpha": float(m.iae_alpha), "iae_theta": float(m.iae_theta), "u_energy": float(m.u_energy),
+        "success_rate": float(m.success), "swingup_time": float(m.swingup_time)}}  # fmt: skip
+    (out / "exp4_ga_convergence_quick.json").write_text(__import__("json").dumps(fresh, indent=1))
+    want = {"history": {k: saved["history"][k][: len(v)] for k, v in h.items()}, "best_exact": saved["best_exact"]}
+    return report("exp4_ga_convergence", fresh, want, rtol=1e-7)
+
+
+def main(argv=None) -> int:
+    args = add_quick_args(argparse.ArgumentParser(description=__doc__.splitlines()[0])).parse_args(argv)
+    out = out_dir(args)
+    if args.quick:
+        return quick(out)
     t0 = time.perf_counter()
-    OUT.mkdir(parents=True, exist_ok=True)
-    results = {preset: run(preset) for preset in PRESETS}
+    results = {preset: run(preset, out) for preset in PRESETS}
     wall = time.perf_counter() - t0
-    write_results("exp4_ga_convergence", {"runs": results, "wall_s": wall}, table(results))
+    write_results("exp4_ga_convergence", {"runs": results, "wall_s": wall}, table(results), out)
     print(f"experiment 4 done in {wall:.1f} s")
     return 0
 
