@@ -22,11 +22,14 @@ Outputs (``docs/results/``): ``exp5_requirements.md`` (the checklist) and ``.jso
 ``exp5_disturbance.png`` (item 3's responses) and ``exp5_swingup.png`` (item 2's), each
 with its ``.csv``.
 
-Run: ``python experiments/exp5_requirements.py`` (about 40 s on 2 cores).
+Run: ``python experiments/exp5_requirements.py`` (about 40 s on 2 cores). ``--quick --out
+DIR`` (what the test suite runs): item 2's ``energy+lqg`` swing-up on ``rotpen`` only,
+compared with the committed numbers.
 """
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import jax
@@ -39,7 +42,7 @@ from ripjax.batch import rollout_batch
 from ripjax.engine import rollout
 from ripjax.viz import as_trajectory, wrap
 from ripjax.viz import figures as F
-from _results import OUT, write_results  # experiments/_results.py
+from _results import add_quick_args, out_dir, report, write_results  # experiments/_results.py
 
 TILT = np.deg2rad(15.66)
 TOL_DEG = 4.0
@@ -98,9 +101,15 @@ def swingup(preset: str, loop: str, alpha0: float, config: dict | None = None):
     return row, {"t": tr.t, "x": tr.x, "u": tr.u, "extra": tr.extra}
 
 
-def main() -> int:
+def main(argv=None) -> int:
+    args = add_quick_args(argparse.ArgumentParser(description=__doc__.splitlines()[0])).parse_args(argv)
+    out = out_dir(args)
+    if args.quick:
+        row, _ = swingup("rotpen", "energy+lqg", 0.0)
+        fresh = {"swingup_2s": {"rotpen energy+lqg": row}}
+        write_results("exp5_requirements", fresh, str(fresh) + "\n", out)
+        return report("exp5_requirements", fresh)
     t0 = time.perf_counter()
-    OUT.mkdir(parents=True, exist_ok=True)
     res = {"stabilize_4deg": {}, "swingup_2s": {}, "disturbance_15.66deg": {}}
     dist_runs, dist_styles, swing_runs = {}, {}, {}
     colors = {"rotpen": "tab:blue", "qube2": "tab:orange", "thesis": "tab:gray"}
@@ -127,18 +136,18 @@ def main() -> int:
             res["swingup_2s"][f"{preset} {loop}"] = row
             if loop == "energy+lqg" or preset == "rotpen":
                 swing_runs[f"{preset} {loop}"] = tr
-    F.time_responses(dist_runs, OUT / "exp5_disturbance", signals=("alpha_err", "theta", "u"), styles=dist_styles,
+    F.time_responses(dist_runs, out / "exp5_disturbance", signals=("alpha_err", "theta", "u"), styles=dist_styles,
                      band_deg=TOL_DEG, title="LQG from ±15.66° (solid +, dashed −), 2048-count encoders + 1 mrad noise")  # fmt: skip
     F.plot_panels(
         [{"runs": swing_runs, "signal": "alpha", "title": "pendulum angle (180° upright)"},
          {"runs": swing_runs, "signal": "alpha_err", "legend": False, "ylim": (-30, 30),
           "title": "error from upright (zoom; ±4° shaded)"},
          {"runs": swing_runs, "signal": "u", "legend": False, "title": "motor voltage"}],
-        OUT / "exp5_swingup", band_deg=TOL_DEG, t_max=5.0,
+        out / "exp5_swingup", band_deg=TOL_DEG, t_max=5.0,
         title="Swing-up + LQG: the requirement is upright within 2 s",
     )  # fmt: skip
     res["wall_s"] = time.perf_counter() - t0
-    write_results("exp5_requirements", res, checklist(res))
+    write_results("exp5_requirements", res, checklist(res), out)
     print(f"experiment 5 done in {res['wall_s']:.1f} s")
     return 0
 

@@ -9,11 +9,14 @@ changes. Mass changes keep each link's shape (inertia scales with mass: a denser
 so every sample is physical.
 
 Outputs: ``docs/results/l1_vs_lqg_masses.md`` (table) and ``.json`` (per-plant metrics).
-Run: ``python experiments/l1_vs_lqg_masses.py`` (about a minute on 2 cores).
+Run: ``python experiments/l1_vs_lqg_masses.py`` (about a minute on 2 cores). ``--quick --out
+DIR`` (what the test suite runs): the whole grid for ``lqg`` on ``rotpen`` only, compared
+with the committed numbers.
 """
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import jax
@@ -23,7 +26,7 @@ import numpy as np
 import ripjax
 from ripjax.closed_loop import build
 from ripjax.batch import rollout_batch
-from _results import write_results  # experiments/_results.py
+from _results import add_quick_args, out_dir, report, write_results  # experiments/_results.py
 
 N_ARM, N_PEND = 9, 9
 ARM = np.geomspace(0.06, 3.0, N_ARM)
@@ -52,11 +55,12 @@ def plants(p: ripjax.PlantParams):
     return batch, x0, ma, mp
 
 
-def run(preset: str) -> dict:
+def run(preset: str, loops=tuple(LOOPS)) -> dict:
     p = ripjax.preset(preset)
     batch, x0, ma, mp = plants(p)
     out = {}
-    for label, (name, conf) in LOOPS.items():
+    for label in loops:
+        name, conf = LOOPS[label]
         cl = build(name, p, {**conf, "sensor": SENSOR}, preset_name=preset)
         t0 = time.perf_counter()
         m = rollout_batch(batch, cl.controller, cl.gains, x0, cl.rollout_config(5.0), sensor=cl.sensor, key=jax.random.key(0)).metrics
@@ -111,9 +115,15 @@ def table(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main() -> int:
+def main(argv=None) -> int:
+    args = add_quick_args(argparse.ArgumentParser(description=__doc__.splitlines()[0])).parse_args(argv)
+    out = out_dir(args)
+    if args.quick:
+        results = {"rotpen": run("rotpen", ("lqg",))}
+        write_results("l1_vs_lqg_masses", results, table(results), out)
+        return report("l1_vs_lqg_masses", results)
     results = {pre: run(pre) for pre in ("qube2", "rotpen")}
-    write_results("l1_vs_lqg_masses", results, table(results))
+    write_results("l1_vs_lqg_masses", results, table(results), out)
     return 0
 
 

@@ -7,11 +7,15 @@ rms of ``estimate_velocity`` against the rms of the raw central difference, whos
 quantization noise it removes). Writes ``docs/results/realdata_summary.{json,md}``;
 ``tests/test_data.py`` runs :func:`summarize` (skipped when the folder is absent).
 
-    PYTHONPATH=. python experiments/realdata_summary.py
+    PYTHONPATH=. python experiments/realdata_summary.py [--quick --out DIR]
+
+``--quick`` (what the test suite runs): the same summary, written under ``DIR`` and
+compared with the committed numbers.
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 from pathlib import Path
@@ -82,18 +86,20 @@ def table(results: dict) -> str:
     )
 
 
-def main() -> int:
-    from _results import write_results
+def main(argv=None) -> int:
+    from _results import add_quick_args, out_dir, report, write_results
 
+    args = add_quick_args(argparse.ArgumentParser(description=__doc__.splitlines()[0])).parse_args(argv)
+    out = out_dir(args)
     root = shared_realdata_dir()
     if root is None:
         print("../shared/realdata not found (set $RIPJAX_REALDATA)")
         return 1
     t0 = time.perf_counter()
-    results = summarize(root)
-    text = "# The shared real-rig logs, read by ripjax.data\n\n" + table(results)
-    write_results("realdata_summary", {"logs": results, "wall_s": time.perf_counter() - t0}, text)
-    return 0
+    results = {"logs": summarize(root), "wall_s": time.perf_counter() - t0}
+    text = "# The shared real-rig logs, read by ripjax.data\n\n" + table(results["logs"])
+    write_results("realdata_summary", results, text, out)
+    return report("realdata_summary", results) if args.quick else 0
 
 
 if __name__ == "__main__":

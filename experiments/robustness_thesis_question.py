@@ -16,7 +16,10 @@ as their model. Encoders: 2048 counts/rev + 1 mrad noise. 5 s at 1 ms, controlle
 
 Writes ``docs/results/robustness_thesis_question.{md,json}`` and the sensitivity plots of
 two sweeps. Run: ``python experiments/robustness_thesis_question.py [--n N]`` (about 5
-minutes on 2 cores at the default N = 5000).
+minutes on 2 cores at the default N = 5000). ``--quick --out DIR`` (what the test suite
+runs): the committed table rewritten from the committed JSON (it must equal the committed
+``.md``), and one row (LQG on rotpen, thesis ranges) with 64 plants, whose 95 % interval
+must hold the committed 5000-plant success rate.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ import ripjax  # noqa: E402
 from ripjax.closed_loop import build  # noqa: E402
 from ripjax.distributions import dist_preset  # noqa: E402
 from ripjax.sweep import run_sweep  # noqa: E402
+from _results import add_quick_args, out_dir  # noqa: E402  (experiments/_results.py)
 
 OUT = Path(__file__).resolve().parent.parent / "docs" / "results"
 SENSOR = {"sensor": {"noise_std": [1e-3, 1e-3], "counts_per_rev": 2048.0}}
@@ -60,27 +64,54 @@ def _q(r, m, p):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser()
+    ap = add_quick_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--n", type=int, default=5000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--table-only", action="store_true", help="rewrite the table from the JSON")
     args = ap.parse_args(argv)
-    if args.table_only:
+    out = out_dir(args)
+    if args.table_only or args.quick:
         d = json.loads((OUT / "robustness_thesis_question.json").read_text())
-        write_table(d["n"], d["seed"], d["wall_s"], d["results"])
+        text = write_table(d["n"], d["seed"], d["wall_s"], d["results"], out)
+        if not args.quick:
+            return 0
+        if text != (OUT / "robustness_thesis_question.md").read_text():
+            print("robustness_thesis_question.md is not the table of robustness_thesis_question.json")
+            return 1
+        row = sweep_rows([("stabilize", "rotpen", "thesis")], ["lqg"], 64, args.seed, out)[0]
+        want = next(r for r in d["results"] if (r["question"], r["preset"], r["distribution"], r["controller"])
+                    == ("stabilize", "rotpen", "thesis", "lqg"))  # fmt: skip
+        lo, hi = row["wilson95"]
+        if not lo <= want["success_rate"] <= hi:
+            print(f"the committed success rate {want['success_rate']:.3f} is outside [{lo:.3f}, {hi:.3f}] of 64 plants")
+            return 1
+        print(f"robustness_thesis_question: the committed table is its JSON's; 64 plants give [{lo:.3f}, {hi:.3f}], "
+              f"holding the committed {want['success_rate']:.3f}")  # fmt: skip
         return 0
-    results = []
     t_all = time.perf_counter()
-    for question, preset, dname in CASES:
+    results = sweep_rows(CASES, None, args.n, args.seed, out)
+    wall = time.perf_counter() - t_all
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "robustness_thesis_question.json").write_text(json.dumps({"n": args.n, "seed": args.seed, "wall_s": wall,
+                                                                     "results": results}, indent=1))  # fmt: skip
+    write_table(args.n, args.seed, wall, results, out)
+    return 0
+
+
+def sweep_rows(cases, loops, n: int, seed: int, out: Path) -> list[dict]:
+    """One sweep per (question, preset, distribution) of ``cases`` and loop (``loops``, else
+    :data:`LOOPS` of the question); the sensitivity plots of :data:`PLOTS` go to ``out``."""
+    results = []
+    for question, preset, dname in cases:
         p = ripjax.preset(preset)
-        for loop in LOOPS[question]:
+        for loop in loops or LOOPS[question]:
             cl = build(loop, p, SENSOR, preset_name=preset)
             with tempfile.TemporaryDirectory() as d:
                 want_plot = (question, preset, dname, loop) in PLOTS
-                s = run_sweep(cl, p, dist_preset(dname), n=args.n, seed=args.seed, out=d if want_plot else None,
+                s = run_sweep(cl, p, dist_preset(dname), n=n, seed=seed, out=d if want_plot else None,
                               plot=want_plot, meta={"preset": preset, "dist_preset": dname})  # fmt: skip
                 if want_plot:
-                    shutil.copy(Path(d) / "sensitivity.png", OUT / f"sensitivity_{loop}_{preset}_{dname}.png")
+                    shutil.copy(Path(d) / "sensitivity.png", out / f"sensitivity_{loop}_{preset}_{dname}.png")
             lo, hi = s["success_wilson95"]
             row = {
                 "question": question, "preset": preset, "distribution": dname, "controller": loop,
@@ -97,15 +128,10 @@ def main(argv=None) -> int:
             results.append(row)
             print(f"{question:<9} {preset:<6} {dname:<16} {loop:<10} success {100 * s['success_rate']:5.1f} % "
                   f"[{100 * lo:.1f}, {100 * hi:.1f}]  ({s['timing']['wall_s']:.0f} s)", flush=True)  # fmt: skip
-    wall = time.perf_counter() - t_all
-    OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / "robustness_thesis_question.json").write_text(json.dumps({"n": args.n, "seed": args.seed, "wall_s": wall,
-                                                                     "results": results}, indent=1))  # fmt: skip
-    write_table(args.n, args.seed, wall, results)
-    return 0
+    return results
 
 
-def write_table(n, seed, wall, results) -> str:
+def write_table(n, seed, wall, results, out: Path = OUT) -> str:
     lines = [
         "# The thesis's robustness question, by Monte Carlo",
         "",
@@ -134,7 +160,7 @@ def write_table(n, seed, wall, results) -> str:
     lines.append("")
     lines.append(f"Total wall time {wall:.0f} s.")
     text = "\n".join(lines) + "\n"
-    (OUT / "robustness_thesis_question.md").write_text(text)
+    (out / "robustness_thesis_question.md").write_text(text)
     print(text)
     return text
 

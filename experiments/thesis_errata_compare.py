@@ -7,11 +7,13 @@ parameters onto ripjax's fields. Both use the deviation ``alpha - pi`` from upri
 the same sign (thesis Chapter 6 convention), so entries compare one to one.
 
 Run: ``python experiments/thesis_errata_compare.py`` (rewrites the section between the
-markers in place and prints it).
+markers in place and prints it). ``--quick --out DIR`` (what the test suite runs): writes
+the section to ``DIR`` and checks that the committed document holds exactly it.
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
 from pathlib import Path
 
@@ -21,6 +23,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 import ripjax  # noqa: E402
+from _results import add_quick_args, out_dir  # noqa: E402
 from thesis_appendix import thesis_appendix_model  # noqa: E402
 
 DOC = HERE.parent / "docs" / "thesis-errata.md"
@@ -92,9 +95,17 @@ def section() -> str:
     return "\n".join(lines)
 
 
-def main() -> int:
+def main(argv=None) -> int:
+    args = add_quick_args(argparse.ArgumentParser(description=__doc__.splitlines()[0])).parse_args(argv)
     text = DOC.read_text()
     new = section()
+    if args.quick:
+        (out_dir(args) / "thesis_errata_side_by_side.md").write_text(new + "\n")
+        if new not in text:
+            print(f"{DOC.name}: its side-by-side section is not what the script produces (rerun the script)")
+            return 1
+        print(f"{DOC.name}: the side-by-side section is the script's")
+        return 0
     if BEGIN in text and END in text:
         head, rest = text.split(BEGIN, 1)
         _, tail = rest.split(END, 1)

@@ -2,7 +2,11 @@
 
 Run::
 
-    /tmp/venv/bin/python experiments/tune_thesis_protocol.py [--quick]
+    python experiments/tune_thesis_protocol.py [--small] [--quick --out DIR]
+
+``--small``: every part at small sizes, to check the script (numbers not for the docs).
+``--quick`` (what the test suite runs): the committed tuned and thesis gains re-scored on
+the nominal plant by the independent path of 3., compared with the committed numbers.
 
 What it measures (printed, and saved to ``docs/results/tuning.json``; the convergence
 figure goes to ``docs/results/ga_convergence.png``):
@@ -65,6 +69,9 @@ from tuning.ga import GAConfig  # noqa: E402
 from tuning.grad import GradConfig, smooth_cost  # noqa: E402
 from tuning.runner import device_info, tune, versions  # noqa: E402
 from tuning.space import space_preset  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "experiments"))
+from _results import add_quick_args, committed, out_dir, report  # noqa: E402
 
 OUT = ROOT / "docs" / "results"
 PRESET = "rotpen"
@@ -146,16 +153,16 @@ def summary_row(method: str, fitness: str, res: dict) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="small sizes, to check the script (numbers not for the docs)")
+    ap = add_quick_args(argparse.ArgumentParser(description=__doc__.split("\n")[0]))
+    ap.add_argument("--small", action="store_true", help="small sizes, to check the script (numbers not for the docs)")
     ap.add_argument("--skip-large", action="store_true")
     ap.add_argument("--timing-only", action="store_true",
                     help="rerun only the timings (1 and 2: the thesis protocol three times, the large protocol) and "
                          "update them in an existing tuning.json")  # fmt: skip
-    ap.add_argument("--out", default=str(OUT))
     args = ap.parse_args(argv)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = out_dir(args)
+    if args.quick:
+        return quick()
     enable_compilation_cache()
     if args.timing_only:
         return timing_only(out)
@@ -214,7 +221,7 @@ def main(argv=None) -> int:
 
     # 2. the large protocol --------------------------------------------------------------
     if not args.skip_large:
-        pop, gens = (512, 10) if args.quick else (4096, 100)
+        pop, gens = (512, 10) if args.small else (4096, 100)
         prob32 = Problem(loop, space_preset("thesis"), plant, FitnessConfig(dtype="float32"), preset_name=PRESET)
         res = tune(prob32, ga=GAConfig(pop_size=pop, generations=gens), seed=0, chunk=10)
         t = res["timing"]
@@ -241,7 +248,7 @@ def main(argv=None) -> int:
     starts, every = 5, 10
     for cfg, tag in ((nominal, "nominal"), (robust, "robust M=64 (mean)")):
         prob = Problem(loop, space_preset("thesis"), plant, cfg, preset_name=PRESET)
-        gcfg = GAConfig(generations=4 if args.quick else 20)
+        gcfg = GAConfig(generations=4 if args.small else 20)
         budget = gcfg.rollouts() * cfg.robust
         ga_res = tune(prob, ga=gcfg, seed=0)
         k = grad_steps_for_budget(budget, starts, cfg.robust, every)
@@ -290,6 +297,15 @@ def main(argv=None) -> int:
     figure(results, out / "ga_convergence.png")
     print(f"wrote {out / 'tuning.json'} and {out / 'ga_convergence.png'}")
     return 0
+
+
+def quick() -> int:
+    """Re-score the committed nominal rows of 3. (the thesis's and the GA's gains)."""
+    saved = [c for c in committed("tuning")["thesis_vs_tuned"] if c["fitness_kind"] == "nominal"]
+    plant = ripjax.preset(PRESET)
+    fresh = [{**thesis_gains_scores(plant, FitnessConfig(), c["gains"], c["label"]), "fitness_kind": "nominal"}
+             for c in saved]  # fmt: skip
+    return report("tuning", {"thesis_vs_tuned": fresh}, {"thesis_vs_tuned": saved})
 
 
 def timing_only(out: Path) -> int:

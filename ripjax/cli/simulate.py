@@ -7,6 +7,13 @@
     ripjax simulate [--preset NAME | --params FILE] --controller NAME [--config FILE.toml]
                     [--x0 ...] [--seed N] [--duration S] [--dt S] [--out FILE.npz] [--json]
     ripjax simulate --print-config NAME [--preset NAME | --params FILE]   # NAME: see --controller
+
+Long runs: the trajectory is kept only where it is written (``--out``, ``--rerun``); its
+memory is estimated before anything runs, and one that would not fit is decimated (every
+k-th controller sample, said on stderr) or, with an explicit ``--save-every``, refused
+with one line saying what fits. A run of more than :data:`PROGRESS_STEPS` plant steps
+reports its progress on stderr and stops at Ctrl-C within one report (exit 130, nothing
+written).
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ from ._common import (CliError, add_plant_args, add_recording_args, applicable_m
 # the rollout's output, its host copy and the trajectory with the final state appended)
 BYTES_PER_SAMPLE = 320
 MAX_STEPS = 2**31 - 1  # plant steps of one rollout (the scan's step counter is int32)
+PROGRESS_STEPS = 2_000_000  # plant steps from which a run reports progress (seconds of compute)
 
 
 def add_parser(subparsers):
@@ -43,8 +51,9 @@ def add_parser(subparsers):
                    help="simulated time [s] (default 5)")
     p.add_argument("--dt", type=positive_float("--dt"), default=None, metavar="S",
                    help="plant (RK4) step [s] (default 0.001); the controller's sample time must be a multiple")
-    p.add_argument("--save-every", type=int_at_least("--save-every", 1), default=1, metavar="K",
-                   help="keep every K-th controller sample of the trajectory (default 1: all)")
+    p.add_argument("--save-every", type=int_at_least("--save-every", 1), default=None, metavar="K",
+                   help="keep every K-th controller sample of the trajectory (default 1: all, or the fewest that "
+                        "fit in memory)")  # fmt: skip
     p.add_argument("--out", default=None, metavar="FILE.npz",
                    help="write the trajectory, the plant parameters and the loop settings to this .npz file")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
@@ -115,19 +124,55 @@ def run(args) -> int:
     if probe.n_steps > MAX_STEPS:
         raise CliError(f"--duration {duration} at --dt {dt} is {probe.n_steps:.3g} RK4 steps; one rollout takes at "
                        f"most {MAX_STEPS} (--duration <= {MAX_STEPS * dt:.4g} s at this dt)")  # fmt: skip
-    k = args.save_every
-    need = (probe.n_ticks // k + 2) * BYTES_PER_SAMPLE
-    budget = memory_budget()
-    if need > budget:
-        fit_s = budget / BYTES_PER_SAMPLE * k * probe.ctrl_dt
-        k_fit = -(-probe.n_ticks * BYTES_PER_SAMPLE // budget)
-        raise CliError(f"--duration {duration} s would keep {probe.n_ticks // k:.3g} samples ({fmt_bytes(need)}, more "
-                       f"than the {fmt_bytes(budget)} this run may use): use --duration <= {fit_s:.4g} s or "
-                       f"--save-every >= {k_fit}")  # fmt: skip
-    if probe.n_ticks % k:
-        raise CliError(f"--save-every {k} must divide the number of controller samples {probe.n_ticks}")
+    k = save_every(args.save_every, probe, duration, out is not None or rec_path is not None)
     cfg = RolloutConfig(**kw, save_every=k) if cl is None else cl.rollout_config(**kw, save_every=k)
     return _simulate(args, p, cl, ctrl, gains, sensor, x0, cfg, out, rec_path)
+
+
+def save_every(asked: int | None, probe, duration: float, keep: bool) -> int | None:
+    """Controller samples per kept trajectory sample: ``None`` (keep none) when nothing is
+    written; ``asked`` when its trajectory fits in :func:`memory_budget` (else a one-line
+    refusal saying what fits); without ``asked``, 1 or the smallest divisor of the sample
+    count whose trajectory fits (said on stderr)."""
+    import sys
+
+    n = probe.n_ticks
+    if asked is not None and n % asked:
+        raise CliError(f"--save-every {asked} must divide the number of controller samples {n}")
+    if not keep:
+        return None  # only the final state and the metrics are reported: constant memory
+    budget = memory_budget()
+    k = 1 if asked is None else asked
+    need = (n // k + 2) * BYTES_PER_SAMPLE
+    if need <= budget:
+        return k
+    k_fit = -(-(n * BYTES_PER_SAMPLE) // max(1, budget - 2 * BYTES_PER_SAMPLE))
+    k_div = _smallest_divisor_at_least(n, k_fit)
+    if asked is not None:
+        fit_s = (budget // BYTES_PER_SAMPLE - 2) * k * probe.ctrl_dt
+        raise CliError(f"--duration {duration} s would keep {n // k:.3g} samples ({fmt_bytes(need)}, more than the "
+                       f"{fmt_bytes(budget)} this run may use): use --duration <= {fit_s:.4g} s or --save-every "
+                       f"{k_div} (or leave --save-every out)")  # fmt: skip
+    kept = n // k_div
+    print(f"ripjax: note: keeping every {k_div}-th controller sample ({kept} samples, "
+          f"{fmt_bytes((kept + 2) * BYTES_PER_SAMPLE)}): all {n} would need {fmt_bytes(need)}, more than the "
+          f"{fmt_bytes(budget)} this run may use (--save-every K sets it)", file=sys.stderr)  # fmt: skip
+    return k_div
+
+
+def _smallest_divisor_at_least(n: int, k: int) -> int:
+    """The smallest divisor of ``n`` that is ``>= k`` (``n`` itself at worst)."""
+    if k <= 1:
+        return 1
+    best = n
+    i = 1
+    while i * i <= n:
+        if n % i == 0:
+            for d in (i, n // i):
+                if k <= d < best:
+                    best = d
+        i += 1
+    return best
 
 
 def _simulate(args, p, cl, ctrl, gains, sensor, x0, cfg, out, rec_path) -> int:
@@ -139,11 +184,13 @@ def _simulate(args, p, cl, ctrl, gains, sensor, x0, cfg, out, rec_path) -> int:
     from ..params import params_to_dict
 
     key = None if cl is None else jax.random.key(args.seed)
-    res = rollout(p, ctrl, gains, jnp.asarray(x0, jnp.float64), cfg, sensor=sensor, key=key)
+    res = _rollout_with_progress(p, ctrl, gains, jnp.asarray(x0, jnp.float64), cfg, sensor, key)
     from ..viz import from_rollout, save_npz
 
-    traj = from_rollout(res, cfg)
-    t, x, u, extra = traj
+    x_final = np.asarray(res.x_final, np.float64)
+    if cfg.save_every is not None:
+        traj = from_rollout(res, cfg)
+        t, x, u, extra = traj
     m = {k: (bool(v) if np.asarray(v).dtype == bool else float(v)) for k, v in res.metrics._asdict().items()}
     shown = applicable_metrics(args.controller, m)
     if out is not None:
@@ -160,7 +207,7 @@ def _simulate(args, p, cl, ctrl, gains, sensor, x0, cfg, out, rec_path) -> int:
         "dt": cfg.dt,
         "n_steps": cfg.n_steps,
         "x0": x0,
-        "x_final": [float(v) for v in x[-1]],
+        "x_final": [float(v) for v in x_final],
         "metrics": shown,
         "out": None if out is None else str(out),
     }
@@ -170,7 +217,7 @@ def _simulate(args, p, cl, ctrl, gains, sensor, x0, cfg, out, rec_path) -> int:
         what = f"input {args.input}" if args.input else f"controller {args.controller}"
         print(f"simulated {cfg.duration} s at dt = {cfg.dt} s ({cfg.n_steps} RK4 steps), {what}, "
               f"from x0 = {', '.join(f'{v:.6g}' for v in x0)}")  # fmt: skip
-        print("final state: " + ", ".join(f"{k} = {v:.6g}" for k, v in zip(("theta", "theta_dot", "alpha", "alpha_dot"), x[-1])))
+        print("final state: " + ", ".join(f"{k} = {v:.6g}" for k, v in zip(("theta", "theta_dot", "alpha", "alpha_dot"), x_final)))
         for k, v in shown.items():
             print(f"  {k}: {'never' if v is None and k in ('swingup_time', 't_diverged') else v}")
         if out is not None:
@@ -185,3 +232,78 @@ def _simulate(args, p, cl, ctrl, gains, sensor, x0, cfg, out, rec_path) -> int:
         if not args.json:
             print(f"recording written to {rec_path} (open it with: rerun {rec_path})")
     return 0
+
+
+class _Stopped(Exception):
+    """Raised by the progress report after a Ctrl-C: it ends the running computation."""
+
+
+def _rollout_with_progress(p, ctrl, gains, x0, cfg, sensor, key):
+    """``engine.rollout``; one of more than :data:`PROGRESS_STEPS` plant steps reports its
+    progress on stderr and can be interrupted.
+
+    The report is a ``jax.debug.callback`` every ``every`` controller samples, made by the
+    controller's step (a wrapper that leaves its outputs untouched: the run is the same
+    rollout). The rollout runs in a worker thread so that the main thread can take a
+    Ctrl-C while XLA computes; the next report then raises inside the computation, which
+    ends it. Nothing has been written by then (outputs are written after the run)."""
+    import sys
+    import threading
+    import time
+
+    import jax
+    import jax.numpy as jnp
+
+    from ..engine import rollout
+
+    if cfg.n_steps <= PROGRESS_STEPS:
+        return rollout(p, ctrl, gains, x0, cfg, sensor=sensor, key=key)
+    every = max(1, min(cfg.n_ticks // 100, 20_000))
+    stop = threading.Event()
+    first = []  # (wall time, simulated share) of the first report: the computation's start
+    last = [0.0]
+    tty = sys.stderr.isatty()
+
+    def report(t):
+        if stop.is_set():
+            raise _Stopped()
+        now, done = time.perf_counter(), float(t) / cfg.duration
+        if not first:
+            first.append((now, done))
+        if now - last[0] < (0.5 if tty else 5.0):
+            return
+        last[0] = now
+        t0, d0 = first[0]
+        left = "" if done <= d0 else f", ~{(now - t0) * (1 - done) / (done - d0):.0f} s left"
+        msg = f"simulate: {100 * done:5.1f} % of {cfg.duration:g} s simulated{left} (Ctrl-C stops it)"
+        print(("\r" + msg) if tty else msg, end="" if tty else "\n", file=sys.stderr, flush=True)
+
+    def step(g, s, obs, t):
+        u, s = ctrl.step(g, s, obs, t)
+        i = jnp.round(t / cfg.ctrl_dt).astype(jnp.int64)
+        jax.lax.cond(i % every == 0, lambda: jax.debug.callback(report, t), lambda: None)
+        return u, s
+
+    box = {}
+
+    def work():
+        try:
+            box["res"] = jax.block_until_ready(rollout(p, ctrl._replace(step=step), gains, x0, cfg, sensor=sensor, key=key))
+        except BaseException as e:  # noqa: BLE001  (handed to the main thread)
+            box["err"] = e
+
+    th = threading.Thread(target=work, name="ripjax-simulate", daemon=True)
+    th.start()
+    try:
+        while th.is_alive():
+            th.join(0.1)
+    except KeyboardInterrupt:
+        stop.set()  # the next report ends the computation
+        th.join()
+        print(("\n" if tty else "") + "simulate: stopped, nothing written", file=sys.stderr)
+        raise
+    if tty:
+        print(file=sys.stderr)
+    if "err" in box:
+        raise box["err"]
+    return box["res"]
