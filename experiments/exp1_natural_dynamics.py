@@ -21,7 +21,7 @@ heteroclinic orbit), ``exp1_<preset>_energy.png``, each with its ``.csv``;
 ``exp1_natural_dynamics.md`` (table) and ``.json``.
 
 Run: ``python experiments/exp1_natural_dynamics.py`` (about 15 s on 2 cores).
-``--quick --out DIR``: ``qube2`` only (its 10 s runs and figures), compared with the
+``--quick --out DIR``: ``qube2`` at 0 V only (its 10 s run and figures), compared with the
 committed numbers (what the test suite runs).
 """
 
@@ -114,7 +114,10 @@ def main(argv=None) -> int:
     args = add_quick_args(argparse.ArgumentParser(description=__doc__.splitlines()[0])).parse_args(argv)
     out = out_dir(args)
     t_start = time.perf_counter()
-    results = {name: run(name, out) for name in (("qube2",) if args.quick else PRESETS)}
+    if args.quick:
+        results = {"qube2": run("qube2", out, cases=("motor at 0 V (back-EMF braking)",))}
+    else:
+        results = {name: run(name, out) for name in PRESETS}
     results["wall_s"] = time.perf_counter() - t_start
     write_results("exp1_natural_dynamics", results, table(results), out)
     if args.quick:
@@ -123,10 +126,11 @@ def main(argv=None) -> int:
     return 0
 
 
-def run(name: str, out: Path) -> dict:
-    """The three free responses of preset ``name``: figures under ``out``, measures."""
+def run(name: str, out: Path, cases=tuple(CASES)) -> dict:
+    """The free responses (``cases``: labels of :data:`CASES`) of preset ``name``: figures
+    under ``out``, measures."""
     p = ripjax.preset(name)
-    runs = {label: simulate(p, DURATIONS[name], *case) for label, case in CASES.items()}
+    runs = {label: simulate(p, DURATIONS[name], *CASES[label]) for label in cases}
     title = f"{name}: natural dynamics from 15.66° past upright (thesis Figs. 7.2–7.6)"
     F.plot_panels(
         [

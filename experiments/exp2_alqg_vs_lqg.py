@@ -23,7 +23,8 @@ Outputs (``docs/results/``): ``exp2_<preset>_responses.png`` (Figs. 7.8-7.11),
 each with its ``.csv``; ``exp2_alqg_vs_lqg.md`` (table) and ``.json``.
 
 Run: ``python experiments/exp2_alqg_vs_lqg.py`` (about 40 s on 2 cores). ``--quick --out
-DIR``: ``rotpen`` only, compared with the committed numbers (what the test suite runs).
+DIR``: L1-LQG on ``rotpen`` only (no figures), compared with the committed numbers (what
+the test suite runs).
 """
 
 from __future__ import annotations
@@ -65,7 +66,7 @@ def plants(p: ripjax.PlantParams, masses: dict):
     return batch, mp, ma
 
 
-def run(preset: str, fig_dir: Path = OUT) -> dict:
+def run(preset: str, fig_dir: Path | None = OUT, loops=tuple(LOOPS)) -> dict:
     p = ripjax.preset(preset)
     masses = MASSES[preset]
     batch, mp, ma = plants(p, masses)
@@ -73,7 +74,8 @@ def run(preset: str, fig_dir: Path = OUT) -> dict:
     x0 = jnp.tile(jnp.asarray([0.0, 0.0, np.pi + TILT, 0.0]), (n, 1))
     out = {"masses": masses, "nominal": {"m_p": float(p.m_p), "m_a": float(p.m_a)}, "loops": {}}
     trajs = {}
-    for label, name in LOOPS.items():
+    for label in loops:
+        name = LOOPS[label]
         cl = build(name, p, {"sensor": SENSOR}, preset_name=preset)
         res = rollout_batch(batch, cl.controller, cl.gains, x0, cl.rollout_config(DURATION, save_every=SAVE_EVERY), sensor=cl.sensor, key=jax.random.key(0))
         m = jax.tree_util.tree_map(np.asarray, res.metrics)
@@ -88,7 +90,8 @@ def run(preset: str, fig_dir: Path = OUT) -> dict:
                 "theta_max_deg": float(np.rad2deg(m.theta_max[i])), "u_max": float(m.u_max[i]),
             })  # fmt: skip
         out["loops"][label] = rows
-    figures(preset, p, masses, mp, ma, trajs, fig_dir)
+    if fig_dir is not None:
+        figures(preset, p, masses, mp, ma, trajs, fig_dir)
     return out
 
 
@@ -190,12 +193,16 @@ def main(argv=None) -> int:
     args = add_quick_args(argparse.ArgumentParser(description=__doc__.splitlines()[0])).parse_args(argv)
     out = out_dir(args)
     t0 = time.perf_counter()
-    results = {preset: run(preset, out) for preset in (("rotpen",) if args.quick else MASSES)}
+    if args.quick:
+        results = {"rotpen": run("rotpen", None, ("L1-LQG",))}
+    else:
+        results = {preset: run(preset, out) for preset in MASSES}
     maps = {} if args.quick else success_maps(out)
     results["wall_s"] = time.perf_counter() - t0
-    write_results("exp2_alqg_vs_lqg", results, table(results, maps), out)
-    if args.quick:
+    if args.quick:  # one loop: no table
+        write_results("exp2_alqg_vs_lqg", results, json.dumps(results, indent=1) + "\n", out)
         return report("exp2_alqg_vs_lqg", results)
+    write_results("exp2_alqg_vs_lqg", results, table(results, maps), out)
     print(f"experiment 2 done in {results['wall_s']:.1f} s")
     return 0
 

@@ -1,9 +1,44 @@
-"""Test configuration: float64 on (importing ripjax does it), shared fixtures."""
+"""Test configuration: float64 on (importing ripjax does it), shared fixtures, and what
+keeps the suite fast and small.
 
+Compilation, not computation, is most of the suite's time, and live executables most of
+its memory. So:
+
+- one JAX persistent compilation cache for the whole session, in a fresh temporary folder
+  (a run starts cold: nothing from an earlier run or from ``~/.cache`` is reused). The
+  command-line tests' subprocesses get it through ``JAX_COMPILATION_CACHE_DIR`` and
+  ``RIPJAX_CACHE_DIR`` (``ripjax tune``'s own cache), so a program compiled once is
+  loaded, not compiled again, by every other process and after every cache clearing;
+- ``jax.clear_caches()`` after every test module: the executables of a module are freed
+  (another module that needs one loads it from the cache above).
+"""
+
+import os
+import shutil
+import tempfile
+
+import jax
 import numpy as np
 import pytest
 
 import ripjax
+
+_CACHE = tempfile.mkdtemp(prefix="ripjax-test-jax-cache-")
+os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE  # subprocesses
+os.environ["RIPJAX_CACHE_DIR"] = _CACHE  # ripjax tune's enable_compilation_cache
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.2"
+jax.config.update("jax_compilation_cache_dir", _CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    shutil.rmtree(_CACHE, ignore_errors=True)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_executables_after_each_module():
+    yield
+    jax.clear_caches()
 
 
 @pytest.fixture(params=sorted(ripjax.PRESETS))

@@ -51,11 +51,15 @@ def _lagrange_accelerations(p, x, tau, tau_p):
     return jnp.linalg.solve(m, dl_dq - mixed @ qd + gen_force)
 
 
+# the plant is an argument: one compiled program for every preset
+_lagrange_batch = jax.jit(jax.vmap(_lagrange_accelerations, in_axes=(None, 0, 0, 0)))
+
+
 def test_accelerations_match_an_independent_3d_lagrangian(any_preset, rng):
     p = any_preset._replace(c_a=0.0, c_p=0.0)  # dry friction: test_energy_balance_with_coulomb_...
     x = jnp.asarray(rng.uniform([-3, -20, -7, -30], [3, 20, 7, 30], size=(50, 4)))
     tau, tau_p = jnp.asarray(rng.normal(0, 0.1, 50)), jnp.asarray(rng.normal(0, 0.01, 50))
-    ref = np.asarray(jax.jit(jax.vmap(lambda *a: _lagrange_accelerations(p, *a)))(x, tau, tau_p))
+    ref = np.asarray(_lagrange_batch(p, x, tau, tau_p))
     ours = np.stack([np.asarray(v) for v in dynamics.accelerations(p, x, tau, tau_p)], axis=-1)
     for o, r in zip(ours, ref):
         np.testing.assert_allclose(o, r, rtol=1e-9, atol=1e-9 * (1 + np.abs(r).max()))
@@ -136,6 +140,13 @@ def test_rig_effects_match_numpy_reference(any_preset, rng):
     np.testing.assert_allclose(ours, deriv_numpy(p, x, v), rtol=1e-10, atol=1e-10)
 
 
+@jax.jit
+def _energy_rate(p, x, v, tau_p):
+    """dE/dt = grad E . f along the vector field, per row (one program for every preset)."""
+    return jax.vmap(lambda xi, vi, ti: jax.grad(lambda y: ripjax.total_energy(p, y))(xi)
+                    @ dynamics.vector_field(p, xi, vi, ti))(x, v, tau_p)
+
+
 def test_energy_balance_with_coulomb_friction_and_offset(any_preset, rng):
     """dE/dt along the vector field equals the power of every non-conservative torque:
     motor (offset voltage, back-EMF), viscous and Coulomb friction, hinge disturbance."""
@@ -143,8 +154,7 @@ def test_energy_balance_with_coulomb_friction_and_offset(any_preset, rng):
     x = jnp.asarray(rng.uniform([-3, -5, -7, -8], [3, 5, 7, 8], size=(64, 4)))
     v = jnp.asarray(rng.uniform(-3, 3, size=64))
     tau_p = jnp.asarray(rng.normal(0, 0.01, 64))
-    de = jax.vmap(lambda xi, vi, ti: jax.grad(lambda y: ripjax.total_energy(p, y))(xi)
-                  @ dynamics.vector_field(p, xi, vi, ti))(x, v, tau_p)
+    de = _energy_rate(p, x, v, tau_p)
     td, ad = x[:, 1], x[:, 3]
     k_u, k_th = dynamics.motor_gains(p)
     power = ((k_u * (v + p.V_off) - k_th * td) * td - p.b_a * td**2 - p.b_p * ad**2

@@ -41,6 +41,9 @@ def _env_run(env, params, x0, actions, key):
     return (jnp.concatenate([st.x[None], xs]), jnp.concatenate([st.y[None], ys]), r, te, succ)
 
 
+_env_run_jit = jax.jit(_env_run, static_argnums=0)  # one program per env config, however many action sequences
+
+
 @pytest.mark.parametrize("noise", [False, True])
 def test_env_agrees_with_rollout_step_for_step(rotpen, noise):
     """Same actions, same keys: the env's states and encoder readings are the rollout's."""
@@ -53,7 +56,7 @@ def test_env_agrees_with_rollout_step_for_step(rotpen, noise):
     actions = jnp.asarray(12.0 * np.sign(np.sin(2 * np.pi * 1.3 * t)) + np.random.default_rng(0).uniform(-2, 2, n))
     x0 = jnp.array([0.1, 0.0, 0.2, -0.5])
     key = jax.random.key(7)
-    xs, ys, _, te, succ = jax.jit(_env_run, static_argnums=0)(env, params, x0, actions, key)
+    xs, ys, _, te, succ = _env_run_jit(env, params, x0, actions, key)
     rc = ripjax.RolloutConfig(duration=n * cfg.ctrl_dt, dt=cfg.dt, ctrl_every=cfg.ctrl_every, save_every=1)
     sensor = Sensor(noise_std=jnp.asarray(ns), counts_per_rev=jnp.asarray(2048.0))
     res = ripjax.rollout(rotpen, _replay(), {"u": actions}, x0, rc, key=key, sensor=sensor)
@@ -79,12 +82,12 @@ def test_success_flag_is_the_rollouts_metric(rotpen):
     rc = ripjax.RolloutConfig(duration=cfg.duration, dt=cfg.dt, ctrl_every=cfg.ctrl_every, save_every=1)
     res = ripjax.rollout(rotpen, loop.controller, loop.gains, x0, rc)
     # replay the LQR's applied voltages in the env
-    xs, _, _, _, succ = _env_run(env, params, x0, res.trajectory.u, jax.random.key(0))
+    xs, _, _, _, succ = _env_run_jit(env, params, x0, res.trajectory.u, jax.random.key(0))
     np.testing.assert_allclose(xs[-1], res.x_final, atol=1e-10)
     assert bool(res.metrics.success) and bool(succ[-1])
     zero = jnp.zeros(cfg.max_steps)
     res0 = ripjax.rollout(rotpen, _replay(), {"u": zero}, x0, rc)
-    _, _, _, _, succ0 = _env_run(env, params, x0, zero, jax.random.key(0))
+    _, _, _, _, succ0 = _env_run_jit(env, params, x0, zero, jax.random.key(0))
     assert not bool(res0.metrics.success) and not bool(succ0[-1])
 
 

@@ -2,6 +2,7 @@
 intervals, the data's blind spots are flagged, the real rigs' documented controller is
 reproduced."""
 
+import functools
 import json
 import math
 import sys
@@ -24,6 +25,7 @@ from ripjax.integrate import delayed_input
 ROOT = Path(__file__).resolve().parent.parent
 
 
+@functools.cache  # one Controller object: one compiled rollout for every test that uses it
 def _sequence_controller():
     """Plays ``gains["v"][k]`` at sample k: the logged voltage as a ripjax controller."""
 

@@ -180,7 +180,6 @@ def _simulate(args, p, cl, ctrl, gains, sensor, x0, cfg, out, rec_path) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from ..engine import rollout
     from ..params import params_to_dict
 
     key = None if cl is None else jax.random.key(args.seed)
@@ -275,7 +274,7 @@ def _rollout_with_progress(p, ctrl, gains, x0, cfg, sensor, key):
         last[0] = now
         t0, d0 = first[0]
         left = "" if done <= d0 else f", ~{(now - t0) * (1 - done) / (done - d0):.0f} s left"
-        msg = f"simulate: {100 * done:5.1f} % of {cfg.duration:g} s simulated{left} (Ctrl-C stops it)"
+        msg = f"simulate: {100 * done:5.1f} % of {cfg.duration:g} s simulated{left} (Ctrl-C stops it)"  # noqa: E501
         print(("\r" + msg) if tty else msg, end="" if tty else "\n", file=sys.stderr, flush=True)
 
     def step(g, s, obs, t):
@@ -288,7 +287,8 @@ def _rollout_with_progress(p, ctrl, gains, x0, cfg, sensor, key):
 
     def work():
         try:
-            box["res"] = jax.block_until_ready(rollout(p, ctrl._replace(step=step), gains, x0, cfg, sensor=sensor, key=key))
+            res = rollout(p, ctrl._replace(step=step), gains, x0, cfg, sensor=sensor, key=key)
+            box["res"] = jax.block_until_ready(res)
         except BaseException as e:  # noqa: BLE001  (handed to the main thread)
             box["err"] = e
 
