@@ -12,7 +12,7 @@ settings (``best``), which are written into that configuration
 ``LOOP.toml``: a configuration in the ``ripjax simulate --print-config`` format, with
 ``--controller`` and the plant from ``--preset``/``--params``. What is written and how the
 code is called: ``docs/export.md`` (:func:`ripjax.export.export_loop`). Refused with one
-line (exit 2): a missing or unreadable source, an unknown language, the L1-adaptive loops.
+line (exit 2): a missing or unreadable source, an unknown language, a learned policy (no emitter yet).
 """
 
 from __future__ import annotations

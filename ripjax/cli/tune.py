@@ -102,7 +102,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="horizon [s] (default 5)")
     p.add_argument("--x0", default=None, metavar="TH,THD,AL,ALD", help="initial state (default 0,0,0.05,0)")
     p.add_argument("--chunk", type=int_at_least("--chunk", 1), default=None, metavar="N",
-                   help="generations (steps) per jitted call, progress updates between (default ~G/10)")
+                   help="generations (steps) per chunk: progress and the checkpoint are written between chunks (default ~G/10)")
     p.add_argument("--elite", type=int_at_least("--elite", 0), default=None, metavar="E",
                    help="GA elite count (default ceil(0.05 pop))")
     p.add_argument("--crossover-fraction", type=float_in("--crossover-fraction", 0.0, 1.0), default=None, metavar="F",

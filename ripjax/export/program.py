@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..closed_loop import ClosedLoop, parse_name
+from ..closed_loop import LOOP_BUILDERS, ClosedLoop, parse_name
 from ..dynamics import motor_gains, pivot_inertia, upright_energy
 from ..params import PlantParams
 
@@ -247,6 +247,9 @@ def _stab(prog, kind, g, x, p, active="1.0"):
 def build_program(loop: ClosedLoop, v_max: float, rig_gains=None) -> Program:
     """The program of ``loop`` (as wrapped by :func:`ripjax.export.rig.rig_loop`: ``rig_gains``
     are the wrapped gains, or None for a loop that reads only the angles)."""
+    if loop.name in LOOP_BUILDERS:
+        raise ExportError(f"closed loop {loop.name!r} cannot be exported yet (a learned policy has no code emitter); "
+                          "exportable: the stabilizers, swing-ups and SWINGUP+STABILIZER loops")  # fmt: skip
     sw, st = parse_name(loop.name)
     if not (np.isfinite(v_max) and v_max > 0):
         raise ExportError(f"v_max must be a finite number > 0 [V], got {v_max}")
