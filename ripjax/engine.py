@@ -56,7 +56,11 @@ class RolloutConfig:
     divergence bounds [rad/s]; upright_tol: band [rad] around upright for settling
     and success; success_window: final window [s] that must stay inside the band (the
     whole horizon when longer than ``duration``); engage_hold: how long [s] the stabilizer
-    must stay engaged for its first engagement to count as the swing-up time.
+    must stay engaged for its first engagement to count as the swing-up time;
+    remat_segment: run the controller samples in segments of this many, each under
+    ``jax.checkpoint`` (reverse-mode differentiation then stores one carry per segment
+    and recomputes a segment's steps, not one carry per step; ``None``: one plain scan;
+    only without a trajectory).
     """
 
     duration: float = 5.0
@@ -69,6 +73,7 @@ class RolloutConfig:
     upright_tol: float = UPRIGHT_TOL
     success_window: float = 1.0
     engage_hold: float = 1.0
+    remat_segment: int | None = None
 
     def __post_init__(self):
         def bad(field, rule, value):
@@ -92,6 +97,13 @@ class RolloutConfig:
                 bad("save_every", "must be None or an integer >= 1", self.save_every)
             if self.n_ticks % self.save_every:
                 bad("save_every", f"must divide the number of controller samples {self.n_ticks}", self.save_every)
+        if self.remat_segment is not None:
+            if not (isinstance(self.remat_segment, int) and self.remat_segment >= 1):
+                bad("remat_segment", "must be None or an integer >= 1", self.remat_segment)
+            if self.n_ticks % self.remat_segment:
+                bad("remat_segment", f"must divide the number of controller samples {self.n_ticks}", self.remat_segment)
+            if self.save_every is not None:
+                bad("remat_segment", "must be None when a trajectory is kept (save_every)", self.remat_segment)
         for f in ("theta_dot_max", "alpha_dot_max", "upright_tol"):
             v = getattr(self, f)
             if not v > 0:
@@ -324,7 +336,16 @@ def _simulate(
             c, _ = tick(c, i)
             return c, None
 
-        carry, _ = jax.lax.scan(body, carry0, jnp.arange(cfg.n_ticks))
+        if cfg.remat_segment is None:
+            carry, _ = jax.lax.scan(body, carry0, jnp.arange(cfg.n_ticks))
+        else:
+            k = cfg.remat_segment
+
+            @jax.checkpoint
+            def segment(c, b):
+                return jax.lax.scan(body, c, b * k + jnp.arange(k))[0], None
+
+            carry, _ = jax.lax.scan(segment, carry0, jnp.arange(cfg.n_ticks // k))
         traj = None
     else:
         k = cfg.save_every

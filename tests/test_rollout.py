@@ -1,5 +1,7 @@
 """The rollout engine: metrics, divergence handling, batching, compilation, validation."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,7 +11,7 @@ import ripjax
 from ripjax.closed_loop import build
 from ripjax.controllers import Controller
 from ripjax.batch import rollout_batch
-from ripjax.engine import RolloutConfig, _rollout_jit, rollout
+from ripjax.engine import RolloutConfig, _rollout_jit, rollout, simulate
 
 X_NEAR_UP = jnp.array([0.0, 0.0, np.pi - 0.05, 0.0])
 
@@ -214,11 +216,31 @@ def test_sensor_noise_is_seeded(qube2):
         ({"input": "current"}, "RolloutConfig.input must be one of"),
         ({"save_every": 7}, "must divide the number of controller samples"),
         ({"theta_dot_max": -1.0}, "theta_dot_max must be > 0"),
+        ({"remat_segment": 7}, "remat_segment must divide the number of controller samples"),
+        ({"remat_segment": 5, "save_every": 5}, "remat_segment must be None when a trajectory is kept"),
     ],
 )
 def test_bad_config_is_refused(kw, words):
     with pytest.raises(ValueError, match=words):
         RolloutConfig(**kw)
+
+
+def test_checkpointed_segments_change_memory_not_results(qube2):
+    """``remat_segment`` (checkpointed segments, for reverse mode's memory): the same metrics
+    (bitwise) and the same reverse-mode gradient as one plain scan."""
+    loop = build("lqg", qube2, preset_name="qube2-courseware")
+    x0 = jnp.array([0.1, 0.0, np.pi - 0.1, 0.0])
+    plain = loop.rollout_config(0.4, dt=1e-3)
+    seg = dataclasses.replace(plain, remat_segment=10)
+
+    def cost(cfg, x0):
+        m = simulate(cfg, loop.controller, qube2, loop.gains, x0).metrics
+        return m.iae_alpha + 0.1 * m.u_energy
+
+    assert float(cost(plain, x0)) == float(cost(seg, x0))
+    g_plain, g_seg = (np.asarray(jax.jit(jax.grad(lambda x, c=c: cost(c, x)))(x0)) for c in (plain, seg))
+    assert np.linalg.norm(g_plain) > 1e-3
+    np.testing.assert_allclose(g_seg, g_plain, rtol=1e-12, atol=1e-15)
 
 
 def test_bad_x0_shape(qube2):

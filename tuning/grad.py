@@ -47,8 +47,9 @@ to the state, so nothing is stored per step and memory does not grow with the ho
 space) this is also the faster mode on CPU: measured on the 2-core machine for 64
 rollouts of 5 s, about 0.4 s per gradient against 1.2 s for reverse mode, and ~9 s to
 compile against ~20-40 s. ``mode="reverse"`` is ``jax.grad`` through the rollout: the
-differentiable rollout (:func:`smooth_cost`) is then the engine's step in a ``lax.scan``
-over segments of ``segment`` controller ticks, each under ``jax.checkpoint``, so the backward pass
+differentiable rollout (:func:`smooth_cost`) is then the engine's scan in segments of
+``segment`` controller ticks, each under ``jax.checkpoint``
+(``RolloutConfig.remat_segment``), so the backward pass
 stores one carry per segment and recomputes a segment's steps when it needs them:
 memory grows like ``n_ticks / segment + segment`` carries, not like the horizon times
 the step's intermediates. Use it for spaces of many settings. Both modes give the same
@@ -77,12 +78,10 @@ import numpy as np
 import optax
 
 from ripjax.closed_loop import parse_name
-from ripjax.controllers.base import Controller, Observation
+from ripjax.controllers.base import Controller
 from ripjax.controllers.swingup import arm_acceleration_to_voltage
 from ripjax.dynamics import pendulum_energy, upright_energy, wrap_angle
 from ripjax.engine import simulate
-from ripjax.integrate import delayed_input, rk4_step, state_from_tuple, state_to_tuple
-from ripjax.sensors import measure
 
 from .fitness import Problem
 
@@ -270,9 +269,9 @@ def smooth_cost(problem: Problem, z, plant, x0, *, surrogate: Surrogate = Surrog
     divergence freeze, the trapezoidal integrals of :class:`~ripjax.engine.Metrics`) with
     the surrogate controller, returning :math:`\\sum_k w_k m_k`, plus the failure penalties
     when the LQR/Kalman design fails (the Riccati ``ok`` flag).
-    Differentiable in ``z``. ``segment=None`` (forward mode) runs ``simulate`` itself;
-    otherwise the same steps run in checkpointed segments of ``segment`` ticks, so that
-    reverse mode's memory stays bounded (module docstring).
+    Differentiable in ``z``. ``segment`` (reverse mode): the rollout runs in checkpointed
+    segments of about ``segment`` ticks (``RolloutConfig.remat_segment``), so that reverse
+    mode's memory stays bounded (module docstring); ``None`` (forward mode): one plain scan.
     """
     gains, ok = problem.gains_ok(z)
     # a failed LQR/Kalman design (the Riccati ``ok`` flag) costs the failure penalties on top,
@@ -281,61 +280,11 @@ def smooth_cost(problem: Problem, z, plant, x0, *, surrogate: Surrogate = Surrog
     ctrl = smooth_controller(problem.loop.name, float(problem.plant.V_max), surrogate)
     x0 = jnp.asarray(x0, problem.dtype)
     weights = problem.cfg.weights
-    if segment is None:
-        m = simulate(problem.rollout_cfg, ctrl, plant, gains, x0, key, problem.sensor).metrics
-        return sum(w * getattr(m, k) for k, w in weights) + pen
-    # Reverse mode: the engine's scan has no checkpointed segments (see the report of issue
-    # 12 for the hook it would need); this is its step, for the integrals the cost uses.
-    rc, dtype, dt, sensor = problem.rollout_cfg, problem.dtype, problem.rollout_cfg.dt, problem.sensor
-    plant = jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype), plant)
-    key = jax.random.key(0) if key is None else key
-    zero = jnp.zeros((), dtype)
-
-    def errs(xs):
-        ea = wrap_angle(xs[2] - jnp.pi)
-        return jnp.abs(ea), ea * ea, jnp.abs(xs[0]), xs[0] * xs[0]
-
-    def plant_step(c, u, i):
-        xs, acc, t_div = c
-        t0 = i * dt
-        t1 = t0 + dt
-        xn = rk4_step(plant, xs, u, zero, dt, rc.input)
-        bad = ~jnp.isfinite(xn[0] + xn[1] + xn[2] + xn[3])
-        bad = bad | (jnp.abs(xn[1]) > rc.theta_dot_max) | (jnp.abs(xn[3]) > rc.alpha_dot_max)
-        div = (t_div < jnp.inf) | bad
-        xn = tuple(jnp.where(div, xo, xi) for xo, xi in zip(xs, xn))
-        h = 0.5 * dt * jnp.where(div, zero, 1.0)
-        ep, en = errs(xs), errs(xn)
-        ia, sa, ta, it, st, tt, ue = acc
-        acc = (ia + h * (ep[0] + en[0]), sa + h * (ep[1] + en[1]), ta + h * (t0 * ep[0] + t1 * en[0]),
-               it + h * (ep[2] + en[2]), st + h * (ep[3] + en[3]), tt + h * (t0 * ep[2] + t1 * en[2]),
-               ue + 2.0 * h * u * u)  # fmt: skip
-        return xn, acc, jnp.where(div & ~(t_div < jnp.inf), t1, t_div)
-
-    def tick(c, i_tick):
-        xs, cstate, acc, t_div, u_prev = c
-        x = state_from_tuple(xs)
-        y = jnp.stack([x[0], x[2]]) if sensor is None else measure(sensor, x, jax.random.fold_in(key, i_tick))
-        t = jnp.asarray(i_tick * rc.ctrl_dt, dtype)
-        u, cstate = ctrl.step(gains, cstate, Observation(x=x, y=y, u_prev=u_prev), t)
-        u = jnp.asarray(u, dtype)
-        if rc.input == "voltage":
-            u = jnp.clip(u, -plant.V_max, plant.V_max)
-        pc = (xs, acc, t_div)
-        for j in range(rc.ctrl_every):  # the plant's input delay: the old command first
-            pc = plant_step(pc, delayed_input(u_prev, u, j, dt, plant.delay), i_tick * rc.ctrl_every + j)
-        return pc[0], cstate, pc[1], pc[2], u
-
-    seg = _segment_len(rc.n_ticks, segment)
-
-    @jax.checkpoint
-    def run_segment(c, b):
-        return jax.lax.scan(lambda c2, j: (tick(c2, b * seg + j), None), c, jnp.arange(seg))[0], None
-
-    c0 = (state_to_tuple(x0), ctrl.init(gains, x0), (zero,) * 7, jnp.asarray(jnp.inf, dtype), zero)
-    c, _ = jax.lax.scan(run_segment, c0, jnp.arange(rc.n_ticks // seg))
-    acc = dict(zip(("iae_alpha", "ise_alpha", "itae_alpha", "iae_theta", "ise_theta", "itae_theta", "u_energy"), c[2]))
-    return sum(w * acc[k] for k, w in weights) + pen
+    rc = problem.rollout_cfg
+    if segment is not None:
+        rc = dataclasses.replace(rc, remat_segment=_segment_len(rc.n_ticks, segment))
+    m = simulate(rc, ctrl, plant, gains, x0, key, problem.sensor).metrics
+    return sum(w * getattr(m, k) for k, w in weights) + pen
 
 
 # ------------------------------------------------------------------ the optimizer
