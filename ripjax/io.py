@@ -48,17 +48,23 @@ def read_table(path: str | Path, what: str, error: type[ValueError], default: st
     """
     path = Path(path)
     suffix = path.suffix.lower().lstrip(".")
-    kind = suffix if suffix in ("toml", "json") else default
     try:
         text = path.read_text()
     except OSError as e:
         raise error(f"cannot read {what} file {str(path)!r}: {e.strerror}") from None
+    return parse_table(text, suffix if suffix in ("toml", "json") else default, str(path), error)
+
+
+def parse_table(text: str, kind: str, source: str, error: type[ValueError]) -> dict:
+    """The top-level table of ``text`` in ``kind`` (``"toml"`` or ``"json"``); a syntax error
+    (with the parser's line and column) or a top level that is not a table raise ``error``
+    with one line naming ``source``."""
     try:
         data = tomllib.loads(text) if kind == "toml" else json.loads(text)
     except (json.JSONDecodeError, tomllib.TOMLDecodeError) as e:
-        raise error(f"{path}: not valid {kind.upper()}: {e}") from None
+        raise error(f"{source}: not valid {kind.upper()}: {e}") from None
     if not isinstance(data, dict):
-        raise error(f"{path}: expected a table of key = value at the top, got {type(data).__name__}")
+        raise error(f"{source}: expected a table of key = value at the top, got {type(data).__name__}")
     return data
 
 

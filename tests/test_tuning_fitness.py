@@ -157,3 +157,5 @@ def test_scenarios_from_a_posterior_distribution(plant):
     np.testing.assert_array_equal(plants.m_p, np.full(256, plant.m_p))
     with pytest.raises(FitnessError, match="unknown table"):
         FitnessConfig(robust=4, scenario_dist="[plants]\nm_p = 1\n")
+    with pytest.raises(FitnessError, match=r"fitness.scenario_dist: not valid TOML: .*line 1, column"):
+        FitnessConfig(robust=4, scenario_dist="[plant\nm_p = 1\n")

@@ -169,14 +169,10 @@ class FitnessConfig:
 
 
 def _dist_spec(text: str):
-    import tomllib
-
     from ripjax.distributions import DistributionError, parse_dist
+    from ripjax.io import parse_table
 
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise FitnessError(f"fitness.scenario_dist: not valid TOML: {e}") from None
+    data = parse_table(text, "toml", "fitness.scenario_dist", FitnessError)
     try:
         return parse_dist(data, source="fitness.scenario_dist")
     except DistributionError as e:
