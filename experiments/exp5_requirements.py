@@ -40,7 +40,8 @@ import ripjax
 from ripjax.closed_loop import build
 from ripjax.batch import rollout_batch
 from ripjax.engine import rollout
-from ripjax.viz import as_trajectory, wrap
+from ripjax.dynamics import wrap_angle
+from ripjax.viz import as_trajectory
 from ripjax.viz import figures as F
 from _results import add_quick_args, out_dir, report, write_results  # experiments/_results.py
 
@@ -54,7 +55,7 @@ PRESETS = ("rotpen", "qube2", "thesis")
 def _last_second_max_err_deg(tr) -> float:
     t = np.asarray(tr.t)
     sel = t >= t[-1] - 1.0
-    return float(np.rad2deg(np.max(np.abs(wrap(np.asarray(tr.x)[sel, 2] - np.pi)))))
+    return float(np.rad2deg(np.max(np.abs(wrap_angle(np.asarray(tr.x)[sel, 2] - np.pi)))))
 
 
 def balance(preset: str, loop: str, signs=(1.0, -1.0)) -> tuple[list, object]:

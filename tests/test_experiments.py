@@ -55,6 +55,7 @@ ELSEWHERE = {
     "bench_env": "tests/test_env_experiments.py",
     "rl_es_swingup": "tests/test_env_experiments.py",
     "bench_riccati": "tests/test_riccati.py",
+    "compare_tuners": "tests/test_compare_tuners.py (problem (a) quick, the committed (a) GA seed 0 and targets)",
 }
 # not yet run by the suite (said here so that the check below stays strict for new scripts)
 NOT_YET = {"identify_robust": "its --quick (100 plants, GA 8 x 2) compares nothing with the committed numbers"}

@@ -68,7 +68,8 @@ class _VersionAction(argparse.Action):
                          help=help or "show program's version number and exit")  # fmt: skip
 
     def __call__(self, parser, namespace, values, option_string=None):
-        parser.exit(message=f"ripjax {_version()}\n")
+        print(f"ripjax {_version()}")  # on stdout, as argparse's own version action
+        parser.exit()
 
 
 def _build_parser() -> Parser:
