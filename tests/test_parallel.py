@@ -1,4 +1,4 @@
-"""The sharded runner gives rollout_batch's per-sample results, on 1, 2 and 4 CPU devices.
+"""The sharded runner gives rollout_batch's per-sample results, on 1 and 2 CPU devices.
 
 The device count of the CPU backend is fixed when JAX starts, so the 2- and 4-device cases
 run the same checks in a subprocess started with ``XLA_FLAGS`` set; in this process they
@@ -99,7 +99,7 @@ def _run_with_devices(n: int, code: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
 
 
-@pytest.mark.parametrize("n", [2, 4])
+@pytest.mark.parametrize("n", [2])  # 4 devices: tests/test_sweep_scale.py runs the same runner on 4
 def test_sharded_matches_rollout_batch_on_n_devices(n):
     code = (
         "import jax, test_parallel as t\n"
