@@ -56,17 +56,22 @@ def jax_outputs(kind, plant, rec, law=None):
 def test_c_matches_jax(kind, record, plant, tmp_path):
     _, rec = record
     loop, u_ref = jax_outputs(kind, plant, rec)
-    files = export_loop(loop, "c", tmp_path, name="ctrl", v_max=plant.V_max, driver=True)
+    u = _run_c(export_loop(loop, "c", tmp_path, name="ctrl", v_max=plant.V_max, driver=True), rec["y"], tmp_path)
+    assert u.shape == u_ref.shape
+    np.testing.assert_allclose(u, u_ref, rtol=1e-9, atol=1e-9)
+
+
+def _run_c(files, y, tmp_path):
+    """Compile the exported C with its driver (strict C99, warnings as errors) and run it on
+    the observations ``y``; the voltages it writes."""
     exe = tmp_path / "drv"
     r = subprocess.run(["cc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-O2", *[str(f) for f in files if f.suffix == ".c"],
                         "-o", str(exe), "-lm"], capture_output=True, text=True)  # fmt: skip
     assert r.returncode == 0, r.stderr
     obs = tmp_path / "obs.txt"
-    obs.write_text("".join(f"{a!r} {b!r}\n" for a, b in rec["y"].tolist()))
+    obs.write_text("".join(f"{a!r} {b!r}\n" for a, b in np.asarray(y).tolist()))
     subprocess.run([str(exe), str(obs), str(tmp_path / "u.txt")], check=True)
-    u = np.loadtxt(tmp_path / "u.txt")
-    assert u.shape == u_ref.shape
-    np.testing.assert_allclose(u, u_ref, rtol=1e-9, atol=1e-9)
+    return np.loadtxt(tmp_path / "u.txt")
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -121,14 +126,7 @@ def _l1_ref(kind, law, plant, rec):
 def test_l1_c_matches_jax(kind, law, l1_record, plant, tmp_path):
     loop, u_ref = _l1_ref(kind, law, plant, l1_record)
     files = export_loop(loop, "c", tmp_path, name="ctrl", v_max=plant.V_max, driver=True)
-    exe = tmp_path / "drv"
-    r = subprocess.run(["cc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-O2", *[str(f) for f in files if f.suffix == ".c"],
-                        "-o", str(exe), "-lm"], capture_output=True, text=True)  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    obs = tmp_path / "obs.txt"
-    obs.write_text("".join(f"{a!r} {b!r}\n" for a, b in l1_record["y"].tolist()))
-    subprocess.run([str(exe), str(obs), str(tmp_path / "u.txt")], check=True)
-    np.testing.assert_allclose(np.loadtxt(tmp_path / "u.txt"), u_ref, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(_run_c(files, l1_record["y"], tmp_path), u_ref, rtol=1e-9, atol=1e-9)
 
 
 @pytest.mark.parametrize("kind,law", L1_KINDS)

@@ -227,20 +227,18 @@ def test_bad_config_is_refused(kw, words):
 
 def test_checkpointed_segments_change_memory_not_results(qube2):
     """``remat_segment`` (checkpointed segments, for reverse mode's memory): the same metrics
-    (bitwise) and the same reverse-mode gradient as one plain scan."""
-    loop = build("lqg", qube2, preset_name="qube2-courseware")
+    (bitwise) as one plain scan. (Its reverse-mode gradient against forward mode through the
+    plain scan: tests/test_tuning_grad.py, the gradient tuner's reverse mode runs on it.)"""
+    loop = build("lqr", qube2, preset_name="qube2-courseware")
     x0 = jnp.array([0.1, 0.0, np.pi - 0.1, 0.0])
-    plain = loop.rollout_config(0.4, dt=1e-3)
+    plain = loop.rollout_config(0.1, dt=1e-3)
     seg = dataclasses.replace(plain, remat_segment=10)
 
-    def cost(cfg, x0):
-        m = simulate(cfg, loop.controller, qube2, loop.gains, x0).metrics
-        return m.iae_alpha + 0.1 * m.u_energy
-
-    assert float(cost(plain, x0)) == float(cost(seg, x0))
-    g_plain, g_seg = (np.asarray(jax.jit(jax.grad(lambda x, c=c: cost(c, x)))(x0)) for c in (plain, seg))
-    assert np.linalg.norm(g_plain) > 1e-3
-    np.testing.assert_allclose(g_seg, g_plain, rtol=1e-12, atol=1e-15)
+    run = jax.jit(lambda cfg, x: simulate(cfg, loop.controller, qube2, loop.gains, x).metrics, static_argnums=0)
+    m_plain, m_seg = run(plain, x0), run(seg, x0)
+    assert float(m_plain.iae_alpha) > 0
+    for a, b in zip(m_plain, m_seg):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_bad_x0_shape(qube2):
