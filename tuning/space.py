@@ -52,7 +52,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from pathlib import Path
 from typing import Any, Callable
 
@@ -476,14 +475,9 @@ def space_from_dict(d: dict, *, source: str = "search space") -> SearchSpace:
 
 def load_space(path: str | Path) -> SearchSpace:
     """Read a search space from a TOML file (see the module docstring)."""
-    path = Path(path)
-    try:
-        d = tomllib.loads(path.read_text())
-    except OSError as e:
-        raise SpaceError(f"cannot read search space file {str(path)!r}: {e.strerror}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise SpaceError(f"{path}: not valid TOML: {e}") from None
-    return space_from_dict(d, source=str(path))
+    from ripjax.io import read_table
+
+    return space_from_dict(read_table(path, "search space", SpaceError, default="toml"), source=str(path))
 
 
 def space_to_toml(space: SearchSpace) -> str:

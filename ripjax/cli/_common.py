@@ -237,16 +237,11 @@ def _plant_for(args, meta: dict | None):
     return preset(DEFAULT_PRESET)
 
 
-def _read_json(path: Path) -> dict:
-    try:
-        data = json.loads(path.read_text())
-    except OSError as e:
-        raise CliError(f"cannot read {str(path)!r}: {e.strerror}") from None
-    except json.JSONDecodeError as e:
-        raise CliError(f"{path}: not valid JSON: {e}") from None
-    if not isinstance(data, dict):
-        raise CliError(f"{path}: expected a JSON object")
-    return data
+def read_json(path: Path, what: str = "result") -> dict:
+    """The JSON object in ``path`` (:func:`ripjax.io.read_table`); one-line CliError otherwise."""
+    from ..io import read_table
+
+    return read_table(path, what, CliError, default="json")
 
 
 def _npz_meta(path: Path) -> dict:
@@ -311,8 +306,8 @@ def record_source(args) -> int:
             raise CliError(f"cannot read trajectory {str(path)!r}: {e}") from None
 
     if (src / "result.json").is_file():
-        result = _read_json(src / "result.json")
-        run = _read_json(src / "run.json") if (src / "run.json").is_file() else {}
+        result = read_json(src / "result.json")
+        run = read_json(src / "run.json") if (src / "run.json").is_file() else {}
         problem = run.get("problem") if isinstance(run.get("problem"), dict) else {}
         p = _plant_for(args, {"params": problem.get("plant"), "preset": result.get("preset")})
         best = src / "best.npz"
@@ -331,7 +326,7 @@ def record_source(args) -> int:
             raise CliError(f"{src / 'result.json'}: {e}") from None
         what = f"tuning run {how}"
     else:
-        summary = _read_json(src / "summary.json") if (src / "summary.json").is_file() else None
+        summary = read_json(src / "summary.json") if (src / "summary.json").is_file() else None
         setup = (summary or {}).get("setup")
         nominal = setup.get("nominal_plant") if isinstance(setup, dict) else None
         p = _plant_for(args, {"params": nominal} if isinstance(nominal, dict) else summary)

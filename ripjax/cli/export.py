@@ -17,11 +17,10 @@ line (exit 2): a missing or unreadable source, an unknown language, a learned po
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
-from ._common import CliError, add_plant_args, closed_loop, float_in, plant
+from ._common import CliError, add_plant_args, closed_loop, float_in, plant, read_json
 
 LANGS = ("c", "python", "matlab")
 
@@ -41,18 +40,6 @@ def add_parser(subparsers):
     return p
 
 
-def _read_json(path: Path, what: str) -> dict:
-    try:
-        data = json.loads(path.read_text())
-    except OSError as e:
-        raise CliError(f"{what}: cannot read {str(path)!r}: {e.strerror}") from None
-    except json.JSONDecodeError as e:
-        raise CliError(f"{what}: {path} is not valid JSON: {e}") from None
-    if not isinstance(data, dict):
-        raise CliError(f"{what}: {path} must hold a JSON object")
-    return data
-
-
 def loop_of_run(run_dir: Path):
     """``(loop, plant)`` of a ``ripjax tune`` output folder: the run's closed loop with its
     best settings, on the run's nominal plant."""
@@ -65,7 +52,7 @@ def loop_of_run(run_dir: Path):
     for f in ("run.json", "result.json"):
         if not (run_dir / f).is_file():
             raise CliError(f"{what}: a tune run folder needs {f} (not a `ripjax tune` output folder)")
-    run, result = _read_json(run_dir / "run.json", what), _read_json(run_dir / "result.json", what)
+    run, result = read_json(run_dir / "run.json", what), read_json(run_dir / "result.json", what)
     problem = run.get("problem")
     best = result.get("best")
     if not isinstance(problem, dict) or not isinstance(best, dict):
