@@ -33,26 +33,35 @@ def test_energy_is_conserved_over_10s(conservative):
 
 X_ORDER = [0.0, 0.0, 1.0, 0.0]  # a 1 rad swing dragging the arm along
 DTS = np.array([4e-3, 2e-3, 1e-3, 5e-4])
+T_ORDER = 0.5  # [s]
 
 
-def test_state_error_falls_at_fourth_order(conservative):
+@pytest.fixture(scope="module")
+def order_runs():
+    """Final states of RK4 at each of DTS over T_ORDER from X_ORDER, on qube2 without friction
+    (one program per step size, shared by the two order tests)."""
+    p = ripjax.preset("qube2-courseware")._replace(b_a=0.0, b_p=0.0)
+    return p, [np.asarray(_free(p, T_ORDER, dt, x0=X_ORDER).x_final) for dt in DTS]
+
+
+def test_state_error_falls_at_fourth_order(order_runs):
     """Global error of RK4 at t = 0.5 s against DOP853 at rtol 1e-13: slope 4 in log-log
     (measured 3.86, 3.94, 3.97 between successive halvings)."""
-    p = conservative
-    ref = solve_ivp_rollout(p._replace(k_m=0.0), X_ORDER, np.array([0.0, 0.5]), rtol=1e-13, atol=1e-14)[-1]
-    errs = np.array([np.linalg.norm(np.asarray(_free(p, 0.5, dt, x0=X_ORDER).x_final) - ref) for dt in DTS])
+    p, xs = order_runs
+    ref = solve_ivp_rollout(p._replace(k_m=0.0), X_ORDER, np.array([0.0, T_ORDER]), rtol=1e-13, atol=1e-14)[-1]
+    errs = np.array([np.linalg.norm(x - ref) for x in xs])
     slope = np.polyfit(np.log(DTS), np.log(errs), 1)[0]
     assert 3.8 < slope < 4.2, (slope, errs)
 
 
-def test_energy_error_falls_at_least_at_fourth_order(conservative):
-    """The energy error of RK4 falls at least as fast as h^4. For oscillatory motion it
-    falls as h^5 (measured slope 4.99): RK4's stability function satisfies
+def test_energy_error_falls_at_least_at_fourth_order(order_runs):
+    """The energy error of RK4 falls at least as fast as h^4 (measured slope 4.48 over 0.5 s).
+    For oscillatory motion it tends to h^5 (4.99 over 2 s): RK4's stability function satisfies
     |R(i w h)|^2 = 1 - (w h)^6 / 72 + ..., an h^6 energy error per step, h^5 over a fixed
     horizon. A first-order-wrong stage would show up as a slope of 2 or less."""
-    p = conservative
+    p, xs = order_runs
     e0 = float(total_energy(p, jnp.asarray(X_ORDER)))
-    errs = np.array([abs(float(total_energy(p, _free(p, 2.0, dt, x0=X_ORDER).x_final)) - e0) for dt in DTS])
+    errs = np.array([abs(float(total_energy(p, jnp.asarray(x))) - e0) for x in xs])
     slope = np.polyfit(np.log(DTS), np.log(errs), 1)[0]
     assert 3.8 < slope < 5.3, (slope, errs)
 
