@@ -235,12 +235,6 @@ def test_policy_controller_sees_what_the_env_shows(rotpen, tmp_path, capsys):
                  "--duration", str(cfg.duration), "--json"]) == 0  # fmt: skip
     out = json.loads(capsys.readouterr().out)
     np.testing.assert_allclose(out["x_final"], st.x, atol=1e-9)
-    # export has no emitter for a policy yet: one line, exit 2, nothing written
-    assert main(["export", str(toml), "--controller", "policy", "--preset", "rotpen", "--lang", "c",
-                 "--out", str(tmp_path / "exp")]) == 2  # fmt: skip
-    err = capsys.readouterr().err
-    assert "cannot be exported yet" in err and err.count("\n") == 1, err
-    assert not (tmp_path / "exp").exists() or not any((tmp_path / "exp").iterdir())
     with pytest.raises(ripjax.closed_loop.ConfigError, match="own sample time 0.002 s"):
         ripjax.closed_loop.build("policy", rotpen, {"policy": {"file": str(tmp_path / "p.npz")}, "timing": {"ctrl_dt": 1e-3}})
     save_policy(tmp_path / "q.npz", pol, EnvConfig(obs="angles"))

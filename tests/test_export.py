@@ -204,3 +204,60 @@ def test_refusals(plant, tmp_path):
         export_loop(loop, "c", tmp_path, name="my-ctrl", v_max=plant.V_max)
     with pytest.raises(ExportError, match="v_max"):
         export_loop(loop, "c", tmp_path, v_max=float("nan"))
+
+
+# ---- a learned MLP policy (ripjax.env.policy): its own velocity filter, features, delay
+
+
+@pytest.mark.parametrize("obs,delay", [("sincos", True), ("angles", False)])
+def test_policy_exports_match_jax(obs, delay, record, plant, tmp_path, capsys):
+    """A policy over the 10 s record's angles: the C, the Python and the ``ripjax export``
+    CLI's code give the JAX policy controller's voltages to 1e-9 (the record is energy+lqg's,
+    so the policy sees a full swing; its weights are bold enough that its output moves)."""
+    import jax
+
+    from ripjax.cli import main
+    from ripjax.env import EnvConfig
+    from ripjax.env.policy import init_mlp, policy_closed_loop, save_policy
+
+    _, rec = record
+    cfg = EnvConfig(obs=obs, delay=delay)
+    pol = init_mlp(jax.random.key(5), obs, (8, 6), v_scale=plant.V_max, dtype=np.float64, out_scale=3.0)
+    loop = policy_closed_loop(pol, cfg)
+    u_ref = replay(loop.controller, loop.gains, rec, plant.V_max)
+    assert np.ptp(u_ref) > 2.0 and np.mean(np.abs(u_ref) < plant.V_max) > 0.5  # reacts, mostly unsaturated
+    if shutil.which("cc") is not None:
+        files = export_loop(loop, "c", tmp_path / "c", name="pol", v_max=plant.V_max, driver=True)
+        np.testing.assert_allclose(_run_c(files, rec["y"], tmp_path), u_ref, rtol=1e-9, atol=1e-9)
+    # through the CLI: the closed-loop name `policy` and its TOML, as `ripjax simulate` takes it
+    save_policy(tmp_path / "p.npz", pol, cfg)
+    toml = tmp_path / "p.toml"
+    toml.write_text(f'[policy]\nfile = "{tmp_path / "p.npz"}"\n')
+    assert main(["export", str(toml), "--controller", "policy", "--preset", PRESET, "--lang", "python",
+                 "--out", str(tmp_path / "py"), "--name", "pol_py"]) == 0, capsys.readouterr().err  # fmt: skip
+    spec = importlib.util.spec_from_file_location("pol_py", tmp_path / "py" / "pol_py.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    s = mod.init()
+    u = np.array([mod.step(s, th, al) for th, al in rec["y"].tolist()])
+    np.testing.assert_allclose(u, u_ref, rtol=1e-9, atol=1e-9)
+    m = export_loop(loop, "matlab", tmp_path / "m", name="pol_m", v_max=plant.V_max)[0].read_text()
+    assert "tanh(" in m and "MLP_W1(" in m
+
+
+def test_a_state_policy_is_refused(plant):
+    import jax
+
+    from ripjax.env import EnvConfig
+    from ripjax.env.policy import init_mlp, policy_closed_loop
+
+    loop = policy_closed_loop(init_mlp(jax.random.key(0), "state", (4,)), EnvConfig(obs="state"))
+    with pytest.raises(ExportError, match="true state .* measures only the angles"):
+        export_loop(loop, "c", "/nonexistent-never-written", v_max=plant.V_max)
+
+
+def test_a_c_name_whose_macros_clash_with_a_constant_is_refused(record, plant, tmp_path):
+    loop = build("energy+lqg", plant, SENSOR, preset_name=PRESET)  # its rig loop has the constant VEL_TS
+    with pytest.raises(ExportError, match="name 'vel' gives the C macro VEL_TS"):
+        export_loop(loop, "c", tmp_path, name="vel", v_max=plant.V_max)
+    assert not any(tmp_path.iterdir())

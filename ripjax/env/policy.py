@@ -43,7 +43,7 @@ from ..sensors import Sensor
 from .core import EnvConfig, obs_size
 
 __all__ = ["init_mlp", "mlp_apply", "obs_scale", "policy_controller", "policy_closed_loop", "sweep_policy", "count_params",
-           "save_policy", "load_policy", "read_policy", "policy_from_config"]
+           "save_policy", "load_policy", "read_policy", "policy_from_config", "policy_env_config"]
 
 
 def obs_scale(kind: str) -> np.ndarray:
@@ -177,7 +177,19 @@ def policy_controller(config: EnvConfig, engage_angle: float = math.pi / 6) -> C
     def record(cs):
         return {"mode": cs["mode"]}
 
-    return Controller(init=init, step=step, record=record, name=f"mlp-policy[{kind}]")
+    ctrl = Controller(init=init, step=step, record=record, name=f"mlp-policy[{kind}]")
+    _ENV_OF[ctrl] = config
+    return ctrl
+
+
+_ENV_OF: dict = {}  # policy controller -> the EnvConfig it was built for (policy_controller is cached)
+
+
+def policy_env_config(controller: Controller) -> EnvConfig | None:
+    """The :class:`~ripjax.env.core.EnvConfig` that :func:`policy_controller` built
+    ``controller`` for (its observation pipeline: features, velocity filter, delay, sample
+    time), or None for a controller that is not a policy (used by :mod:`ripjax.export`)."""
+    return _ENV_OF.get(controller)
 
 
 def policy_closed_loop(params, config: EnvConfig, *, noise_std=(0.0, 0.0), counts_per_rev: float = 2048.0,

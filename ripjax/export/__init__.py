@@ -65,6 +65,10 @@ def export_loop(loop: ClosedLoop, lang: str, out_dir, name: str = "ripjax_ctrl",
     if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]{0,62}", name or ""):
         raise ExportError(f"name must be an identifier (a letter, then letters, digits, _), got {name!r}")
     prog = program_of(loop, v_max=v_max, cutoff_hz=cutoff_hz)
+    clash = [m for m in (f"{name.upper()}_TS", f"{name.upper()}_V_MAX", f"{name.upper()}_H") if m in prog.consts]
+    if lang == "c" and clash:
+        raise ExportError(f"name {name!r} gives the C macro {clash[0]}, which is also a constant of this controller; "
+                          "choose another name")  # fmt: skip
     title = f"ripjax closed loop {loop.name!r}"
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -138,7 +138,7 @@ def emit_python(prog: Program, name: str, title: str) -> str:
     out += [f"    s.{k} = {num(v)}" for k, v in prog.state.items()]
     out += ["    return s", "", "", "def step(s, theta, alpha):",
             '    """One sample: encoder angles [rad] in, motor voltage [V] out (updates ``s``)."""']  # fmt: skip
-    ftab = {"sin": "math.sin", "cos": "math.cos", "exp": "math.exp", "fabs": "abs", **{h: f"_{h}" for h in _HELPERS}}
+    ftab = {"sin": "math.sin", "cos": "math.cos", "exp": "math.exp", "tanh": "math.tanh", "fabs": "abs", **{h: f"_{h}" for h in _HELPERS}}
     for tgt, e in prog.body:
         out.append(f"    {tgt.replace('S.', 's.')} = {_sub_funcs(e, ftab).replace('S.', 's.')}")
     out += ["    return u", ""]
