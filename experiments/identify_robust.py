@@ -13,15 +13,25 @@ that fit leaves uncertain (a joint normal over the seven fitted fields). Here:
 
 Success = upright within 4 deg over the last second, never diverged. Outputs:
 ``docs/results/identify_robust.{json,md}``. Run: ``python experiments/identify_robust.py``
-(about a minute on 2 cores); ``--quick`` (100 plants, a 2-generation GA) is what the tests run.
+(about a minute and a half on 2 cores).
+
+``--quick --out DIR`` (what the tests run) recomputes an exact slice of the committed run
+and compares it with ``docs/results/identify_robust.json``: both loops (the default and the
+committed tuned settings) swept over the first 100 of the same 1000 draws (a sample's plant
+depends on its global index only, so these are the full sweep's first 100 plants; the full
+run records their success counts as ``first_successes``), and the committed GA best
+(``best_normalized``) re-scored by the same robust fitness (``fitness_best``). No GA runs.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -30,12 +40,15 @@ import ripjax  # noqa: E402
 from ripjax.closed_loop import build  # noqa: E402
 from ripjax.distributions import load_dist  # noqa: E402
 from ripjax.sweep import run_sweep  # noqa: E402
+from ripjax.sweep.writer import read_samples  # noqa: E402
 from tuning import FitnessConfig, GAConfig, Problem, tune  # noqa: E402
 from tuning.space import SearchSpace, Setting  # noqa: E402
-from _results import OUT, write_results  # noqa: E402
+from _results import OUT, add_quick_args, committed, out_dir, report, write_results  # noqa: E402
 
 POSTERIOR = OUT / "identify_qube2_posterior.toml"
 LOOP = "energy+lqg"
+N, POP, GENS, ROBUST = 1000, 32, 10, 32
+N_FIRST = 100  # the quick run's slice: the first N_FIRST draws of the sweeps
 
 
 def space(p) -> SearchSpace:
@@ -49,26 +62,64 @@ def space(p) -> SearchSpace:
 
 
 def sweep_rate(loop, p, n: int) -> dict:
-    s = run_sweep(loop, p, load_dist(POSTERIOR), n=n, seed=0, duration=5.0, dtype="float64", plot=False)
+    """Success counts of ``loop`` over the first ``n`` posterior draws (seed 0), and among
+    the first :data:`N_FIRST` of them (``first_successes``)."""
+    with tempfile.TemporaryDirectory(prefix="identify-robust-") as tmp:
+        s = run_sweep(loop, p, load_dist(POSTERIOR), n=n, seed=0, duration=5.0, dtype="float64", plot=False,
+                      out=tmp, fmt="csv")  # fmt: skip
+        rows = read_samples(Path(tmp) / "samples.csv")
+    first = int(np.sum(rows["success"][rows["index"] < N_FIRST]))
     return dict(success=s["success"], accepted=s["accepted"], rejected=s["rejected"], rate=s["success_rate"],
-                ci95=list(s["success_wilson95"]))
+                ci95=list(s["success_wilson95"]), first_successes=first)
 
 
-def run(n: int, pop: int, gens: int) -> dict:
+def problem(p, loop0) -> Problem:
+    """The robust fitness: the mean cost over ``ROBUST`` plants drawn from the posterior."""
+    fit = FitnessConfig(robust=ROBUST, scenario_dist=POSTERIOR.read_text(), x0=(0.0, 0.0, 0.05, 0.0))
+    return Problem(loop0, space(p), p, fit, preset_name="qube2")
+
+
+def settings(best: dict) -> dict:
+    """``{"table.key": value}`` -> ``{table: {key: value}}`` (the loop's override tables)."""
+    over: dict = {}
+    for k, v in best.items():
+        t, key = k.split(".", 1)
+        over.setdefault(t, {})[key] = float(v)
+    return over
+
+
+def run(n: int = N, pop: int = POP, gens: int = GENS) -> dict:
     p = ripjax.preset("qube2")
     loop0 = build(LOOP, p, preset_name="qube2")
     t0 = time.perf_counter()
     untuned = sweep_rate(loop0, p, n)
-    fit = FitnessConfig(robust=32, scenario_dist=POSTERIOR.read_text(), x0=(0.0, 0.0, 0.05, 0.0))
-    problem = Problem(loop0, space(p), p, fit, preset_name="qube2")
-    result = tune(problem, ga=GAConfig(pop_size=pop, generations=gens), seed=0)
-    over: dict = {}
-    for k, v in result["best"].items():
-        t, key = k.split(".", 1)
-        over.setdefault(t, {})[key] = float(v)
+    result = tune(problem(p, loop0), ga=GAConfig(pop_size=pop, generations=gens), seed=0)
+    over = settings(result["best"])
     tuned = sweep_rate(build(LOOP, p, over, preset_name="qube2"), p, n)
-    return dict(loop=LOOP, n=n, ga={"pop": pop, "generations": gens, "robust": 32}, default=loop0.config,
-                tuned_settings=over, fitness_best=float(result["best_fitness"]), untuned=untuned, tuned=tuned, wall_s=time.perf_counter() - t0)  # fmt: skip
+    return dict(loop=LOOP, n=n, n_first=N_FIRST, ga={"pop": pop, "generations": gens, "robust": ROBUST},
+                default=loop0.config, tuned_settings=over, best_normalized=[float(v) for v in result["best_normalized"]],
+                fitness_best=float(result["best_fitness"]), untuned=untuned, tuned=tuned,
+                wall_s=time.perf_counter() - t0)  # fmt: skip
+
+
+def quick(out: Path) -> int:
+    """The committed run's slice (module docstring), recomputed and compared."""
+    import json
+
+    import jax.numpy as jnp
+
+    saved = committed("identify_robust")
+    p = ripjax.preset("qube2")
+    loop0 = build(LOOP, p, preset_name="qube2")
+    first = {}
+    for label, loop in (("untuned", loop0), ("tuned", build(LOOP, p, saved["tuned_settings"], preset_name="qube2"))):
+        s = run_sweep(loop, p, load_dist(POSTERIOR), n=N_FIRST, seed=0, duration=5.0, dtype="float64", plot=False)
+        first[label] = {"first_successes": int(s["success"])}
+    z = jnp.asarray([saved["best_normalized"]], jnp.float64)
+    f = float(np.asarray(problem(p, loop0).fitness(z))[0])
+    fresh = {"n_first": N_FIRST, "default": loop0.config, **first, "fitness_best": f}
+    (out / "identify_robust_quick.json").write_text(json.dumps(fresh, indent=1))
+    return report("identify_robust", fresh)
 
 
 def table(r: dict) -> str:
@@ -84,19 +135,20 @@ def table(r: dict) -> str:
              "Tuned settings: " + ", ".join(f"`{tb}.{k}` = {v:.4g}" for tb, kv in r["tuned_settings"].items()
                                             for k, v in kv.items()) + ".", "",
              f"Rejected draws (a fitted field outside its rule, e.g. negative friction): {u['rejected']}. "
-             f"Wall time {r['wall_s']:.0f} s."]
+             f"Wall time {r['wall_s']:.0f} s.", "",
+             f"What `--quick` recomputes (the tests): of the first {r['n_first']} draws, {u['first_successes']} "
+             f"(default) and {t['first_successes']} (tuned) succeed; the GA's best re-scored gives the fitness "
+             f"{r['fitness_best']:.6g}."]
     return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="100 plants, GA 8 x 2; results not written")
-    args = ap.parse_args(argv)
-    r = run(100, 8, 2) if args.quick else run(1000, 32, 10)
+    args = add_quick_args(argparse.ArgumentParser(description=__doc__.splitlines()[0])).parse_args(argv)
+    out = out_dir(args)
     if args.quick:
-        print(table(r))
-    else:
-        write_results("identify_robust", r, table(r))
+        return quick(out)
+    r = run()
+    write_results("identify_robust", r, table(r), out)
     return 0
 
 

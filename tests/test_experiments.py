@@ -46,6 +46,7 @@ QUICK = {
     "tune_thesis_protocol": [],
     "thesis_errata_compare": ["thesis_errata_side_by_side.md"],
     "realdata_summary": ["realdata_summary.json"],
+    "identify_robust": ["identify_robust_quick.json"],
 }
 # quick runs that live with the tests of their subject
 ELSEWHERE = {
@@ -58,7 +59,7 @@ ELSEWHERE = {
     "compare_tuners": "tests/test_compare_tuners.py (problem (a) quick, the committed (a) GA seed 0 and targets)",
 }
 # not yet run by the suite (said here so that the check below stays strict for new scripts)
-NOT_YET = {"identify_robust": "its --quick (100 plants, GA 8 x 2) compares nothing with the committed numbers"}
+NOT_YET: dict[str, str] = {}
 NEEDS_DATA = {"realdata_summary"}
 
 
