@@ -20,9 +20,13 @@ def _python(code: str, env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", code], env=e, capture_output=True, text=True, timeout=120)
 
 
-def test_help_imports_no_heavy_module():
+@pytest.fixture(scope="module")
+def fresh_help_then_import():
+    """One fresh interpreter: ``ripjax --help`` (``main(['--help'])``), the heavy modules it
+    imported, then ``import ripjax`` (already imported by the CLI: does jax come with it?),
+    then ``import jax`` (float64 on?). One child for the two tests below."""
     code = (
-        "import sys, contextlib, io\n"
+        "import sys, contextlib, io, json\n"
         "from ripjax.cli import main\n"
         "with contextlib.redirect_stdout(io.StringIO()) as f:\n"
         "    try:\n"
@@ -30,25 +34,27 @@ def test_help_imports_no_heavy_module():
         "    except SystemExit as e:\n"
         "        assert e.code in (0, None)\n"
         "assert 'simulate' in f.getvalue()\n"
-        f"print(sorted(m for m in {HEAVY!r} if m in sys.modules))\n"
+        f"heavy = sorted(m for m in {HEAVY!r} if m in sys.modules)\n"
+        "import ripjax\n"
+        "jax_with_ripjax = 'jax' in sys.modules\n"
+        "import jax, jax.numpy as jnp\n"
+        "x64 = bool(jax.config.jax_enable_x64 and jnp.zeros(1).dtype == jnp.float64)\n"
+        "modules = [ripjax.rollout.__module__, ripjax.params.__name__]\n"
+        "print(json.dumps({'heavy': heavy, 'jax_with_ripjax': jax_with_ripjax, 'x64': x64, 'modules': modules}))\n"
     )
     p = _python(code)
     assert p.returncode == 0, p.stderr
-    assert p.stdout.strip() == "[]", f"ripjax --help imported {p.stdout.strip()}"
+    return json.loads(p.stdout)
 
 
-def test_import_ripjax_is_lazy_and_turns_on_float64():
-    code = (
-        "import sys\n"
-        "import ripjax\n"
-        "assert 'jax' not in sys.modules, 'import ripjax imported jax'\n"
-        "import jax, jax.numpy as jnp\n"
-        "assert jax.config.jax_enable_x64 and jnp.zeros(1).dtype == jnp.float64\n"
-        "assert ripjax.rollout.__module__ == 'ripjax.engine' and ripjax.params.__name__ == 'ripjax.params'\n"
-        "print('ok')\n"
-    )
-    p = _python(code)
-    assert p.returncode == 0 and p.stdout.strip() == "ok", p.stderr
+def test_help_imports_no_heavy_module(fresh_help_then_import):
+    assert fresh_help_then_import["heavy"] == [], f"ripjax --help imported {fresh_help_then_import['heavy']}"
+
+
+def test_import_ripjax_is_lazy_and_turns_on_float64(fresh_help_then_import):
+    r = fresh_help_then_import
+    assert not r["jax_with_ripjax"], "import ripjax imported jax"
+    assert r["x64"] and r["modules"] == ["ripjax.engine", "ripjax.params"]
     # jax imported first, ripjax second: float64 still on
     p = _python("import jax\nimport ripjax\nassert jax.config.jax_enable_x64\nprint('ok')")
     assert p.returncode == 0 and p.stdout.strip() == "ok", p.stderr
@@ -101,13 +107,13 @@ def test_compilation_cache_unwritable_folder_is_not_an_error(tmp_path):
 
 
 def test_bench_latency_quick_table_matches_json(tmp_path):
-    p = subprocess.run([sys.executable, str(ROOT / "experiments" / "bench_latency.py"), "--quick", "--out", str(tmp_path)],
-                       env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True, timeout=300)  # fmt: skip
-    assert p.returncode == 0, p.stderr[-3000:]
+    # the benchmark's own process is not what it measures (its commands run as children)
+    sys.path.insert(0, str(ROOT / "experiments"))
+    from bench_latency import PARTS, main
+
+    assert main(["--quick", "--out", str(tmp_path)]) == 0
     res = json.loads((tmp_path / "bench_latency.json").read_text())
     md = (tmp_path / "bench_latency.md").read_text()
-    sys.path.insert(0, str(ROOT / "experiments"))
-    from bench_latency import PARTS
 
     rows = [l for l in md.splitlines() if l.startswith("| ") and not l.startswith("| command")]
     assert len(rows) == len(res["rows"]) == 2 * len(res["commands"])
