@@ -1,12 +1,18 @@
 """The engine and GPU benchmarks' quick modes run and write what the docs quote (no
 timings asserted: those are the benchmarks' business). The NumPy and numba baselines are
 checked against ripjax's trajectories by the benchmark itself before they are timed; here
-the NumPy closed form is checked against ripjax's rollout directly, open loop and LQG."""
+the NumPy closed form is checked against ripjax's rollout directly, open loop and LQG.
+
+The benchmarks run in this process (``main(argv)``; what they measure is the code, not a
+fresh process), on one device (the suite's backend is up before they could ask for one per
+core: they warn and go on), and at the same shapes: the quick horizon (0.2 s), batch 64,
+float64, and the runner the benchmarks time (``sharded_rollout_batch``). So bench_gpu's
+engine part runs the programs compiled before it: the open loop of bench_engine's quick run
+and the LQG of the closed-form check."""
 
 import json
-import os
-import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -15,12 +21,15 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
 
+QUICK_BATCH = 64  # bench_gpu's quick batch (bench_gpu.QUICK)
 
-def _run(script, *args, timeout=300):
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    env.pop("XLA_FLAGS", None)
-    return subprocess.run([sys.executable, str(ROOT / "experiments" / script), *args], env=env,
-                          capture_output=True, text=True, timeout=timeout)  # fmt: skip
+
+def _main(module: str, *args) -> int:
+    """``experiments/MODULE.py``'s ``main(args)`` in this process."""
+    mod = __import__(module)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # set_host_device_count: too late in the suite (one device)
+        return mod.main(list(args))
 
 
 @pytest.mark.parametrize("kind", ["lqg"])  # the open loop: test_bench_engine_quick (checked before timing)
@@ -28,12 +37,14 @@ def test_numpy_closed_form_is_ripjax_model(kind):
     import jax.numpy as jnp
 
     import _engine_baselines as eb
-    import ripjax
-    from bench_engine import make_loop
+    from bench_engine import QUICK_DURATION, make_loop
+    from ripjax.parallel import sharded_rollout_batch
 
-    p, ctrl, gains, cfg, x0_fn, g = make_loop(kind, 0.3)
-    x0 = x0_fn(8, np.float64)
-    ref = np.asarray(ripjax.rollout_batch(p, ctrl, gains, jnp.asarray(x0), cfg).x_final)
+    p, ctrl, gains, cfg, x0_fn, g = make_loop(kind, QUICK_DURATION)
+    x0 = x0_fn(QUICK_BATCH, np.float64)
+    # the runner the benchmark times (and checks its baselines against); tests/test_parallel.py
+    # checks it against ripjax.rollout_batch
+    ref = np.asarray(sharded_rollout_batch(p, ctrl, gains, jnp.asarray(x0), cfg).x_final)
     lp = eb.loop_for(p, cfg, "lqg" if kind == "lqg" else "const", 1.0, g, np.float64)
     x = eb.numpy_rollout(lp, x0)
     assert np.max(np.abs(x - ref)) < 1e-10
@@ -41,9 +52,9 @@ def test_numpy_closed_form_is_ripjax_model(kind):
 
 
 def test_bench_engine_quick(tmp_path):
-    p = _run("bench_engine.py", "--quick", "--loops", "open", "--dtypes", "float64", "--batches", "32",
-             "--no-numba", "--no-hlo", "--no-plot", "--out", str(tmp_path))  # fmt: skip
-    assert p.returncode == 0, p.stderr[-3000:]
+    rc = _main("bench_engine", "--quick", "--loops", "open", "--dtypes", "float64", "--batches", str(QUICK_BATCH),
+               "--no-numba", "--no-hlo", "--no-plot", "--out", str(tmp_path))  # fmt: skip
+    assert rc == 0
     res = json.loads((tmp_path / "bench_engine.json").read_text())
     engines = {r["engine"] for r in res["rows"]}
     assert {"sharded", "numpy-cf", "solve_ivp"} <= engines
@@ -56,8 +67,10 @@ def test_bench_engine_quick(tmp_path):
 def test_bench_gpu_quick(tmp_path):
     # the engine part only: the sweep and GA parts are the CLI's sweep and tune (tested in
     # their own files; together ~40 s of compilation here); on a GPU all three run
-    p = _run("bench_gpu.py", "--quick", "--parts", "engine", "--dtypes", "float32", "--out", str(tmp_path))
-    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+    import bench_gpu
+
+    assert bench_gpu.QUICK["batches"] == (QUICK_BATCH,)
+    assert _main("bench_gpu", "--quick", "--parts", "engine", "--dtypes", "float64", "--out", str(tmp_path)) == 0
     res = json.loads((tmp_path / "bench_gpu.json").read_text())
     assert res["machine"]["backend"] == "cpu"
     assert len(res["engine"]["rows"]) == 2 and res["engine"]["best_steps_per_s"] > 0
