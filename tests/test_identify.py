@@ -38,6 +38,9 @@ def _sequence_controller():
     return Controller(init=init, step=step, name="sequence")
 
 
+_PREDICT = jax.jit(predict_segment, static_argnums=(3, 4))  # the plant traced: one compilation for every delay
+
+
 @pytest.mark.parametrize("delay", [0.0, 0.7e-3, 2e-3])
 def test_segment_replay_is_the_rollout(qube2, delay):
     """The identifier's replay of a voltage sequence equals ripjax.rollout of the same
@@ -50,7 +53,7 @@ def test_segment_replay_is_the_rollout(qube2, delay):
     cfg = ripjax.RolloutConfig(duration=n * ts, dt=ts / n_sub, ctrl_every=n_sub, save_every=1)
     res = ripjax.rollout(p, _sequence_controller(), {"v": jnp.asarray(v)}, x0, cfg)
     seg_v = jnp.asarray(np.concatenate([[0.0], v]))  # V[-1] (the rollout starts from u = 0), V[0..n-1]
-    y = predict_segment(p, x0, seg_v, ts, n_sub)
+    y = _PREDICT(jax.tree_util.tree_map(jnp.asarray, p), x0, seg_v, ts, n_sub)
     ref = np.concatenate([np.asarray(res.trajectory.x)[:, [0, 2]], np.asarray(res.x_final)[None, [0, 2]]])
     np.testing.assert_allclose(np.asarray(y), ref, rtol=0, atol=1e-12)
 

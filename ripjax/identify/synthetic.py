@@ -7,6 +7,8 @@ Gaussian noise and 2048-count quantization on both angles.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -53,8 +55,25 @@ def synthetic_log(params: PlantParams, seed: int, *, duration: float = 4.0, ts: 
     return log, np.asarray(states)
 
 
+_PAD = 1024  # samples: logs are simulated in blocks of this length (one compilation for all shorter logs)
+
+
 def _simulate_states(p, x0, v, ts, n_sub):
-    """States at every sample 0..N-1 under ``v``; before the log ``V[-1] := V[0]``."""
+    """States at every sample 0..N-1 under ``v``; before the log ``V[-1] := V[0]``.
+
+    ``v`` is padded with zeros to a multiple of :data:`_PAD` samples and the states cut back
+    to N: the scan is causal, so the first N states are those of the unpadded run, and logs
+    of different lengths share one compiled simulator."""
+    v = np.asarray(v, np.float64)
+    n = v.shape[0]
+    padded = jnp.asarray(np.concatenate([v, np.zeros((-n) % _PAD)]))
+    return np.asarray(_simulator(float(ts), int(n_sub))(p, x0, padded))[:n]
+
+
+@functools.lru_cache(maxsize=16)
+def _simulator(ts: float, n_sub: int):
+    """The jitted simulator of one (sample time, substeps), kept: a new closure per log
+    would be traced and compiled again."""
     from ..integrate import delayed_input, rk4_step
 
     h = ts / n_sub
@@ -71,7 +90,7 @@ def _simulate_states(p, x0, v, ts, n_sub):
         _, xs = jax.lax.scan(sample, tuple(x0), (jnp.concatenate([v[:1], v[:-1]]), v))
         return xs
 
-    return run(p, x0, v)
+    return run
 
 
 # The synthetic-recovery protocol (experiments/identify_synthetic.py, tests/identify)
