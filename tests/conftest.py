@@ -10,9 +10,14 @@ its memory. So:
   ``RIPJAX_CACHE_DIR`` (``ripjax tune``'s own cache), so a program compiled once is
   loaded, not compiled again, by every other process and after every cache clearing;
 - ``jax.clear_caches()`` after every test module: the executables of a module are freed
-  (another module that needs one loads it from the cache above).
+  (another module that needs one loads it from the cache above), and the C heap's free
+  pages are handed back to the system (``malloc_trim``), so that the memory of one module's
+  compilations does not stay with the process for the rest of the session.
 """
 
+import ctypes
+import ctypes.util
+import gc
 import os
 import shutil
 import tempfile
@@ -35,10 +40,20 @@ def pytest_sessionfinish(session, exitstatus):
     shutil.rmtree(_CACHE, ignore_errors=True)
 
 
+try:
+    _LIBC = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    _malloc_trim = _LIBC.malloc_trim
+except (OSError, AttributeError):  # not glibc
+    _malloc_trim = None
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _free_executables_after_each_module():
     yield
     jax.clear_caches()
+    gc.collect()
+    if _malloc_trim is not None:
+        _malloc_trim(0)
 
 
 @pytest.fixture(params=sorted(ripjax.PRESETS))
