@@ -68,3 +68,19 @@ def rng():
 @pytest.fixture
 def rotpen():
     return ripjax.preset("rotpen")
+
+
+# ---- group fa (tuning) -------------------------------------------------------------------
+# The device runner keeps its compiled programs for the process (ripjax.parallel._COMPILED,
+# up to 64), which jax.clear_caches() does not free: free them after each tuning module too.
+_FA_MODULES = {"test_compare_tuners", "test_tuning_grad", "test_tuning_runner", "test_tuning_ga", "test_tuning_cli",
+               "test_tune_lqr_robust", "test_tuning_fitness", "test_tuning_grad_ok", "test_tuning_space"}  # fmt: skip
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _fa_free_device_programs(request):
+    yield
+    if request.module.__name__.rsplit(".", 1)[-1] in _FA_MODULES:
+        from ripjax import parallel
+
+        parallel._COMPILED.clear()

@@ -67,7 +67,9 @@ def test_resumed_run_equals_uninterrupted_run_bit_for_bit(problem, tmp_path):
 
 
 def test_result_files(problem, tmp_path):
-    res = tune(problem, ga=GA, seed=0, chunk=4, out_dir=tmp_path)
+    # 4 generations: a GA step program not compiled yet in this process (compile_s > 0; runs
+    # of the same settings reuse the programs and compile nothing)
+    res = tune(problem, ga=GAConfig(pop_size=8, generations=4), seed=0, chunk=4, out_dir=tmp_path)
     on_disk = json.loads((tmp_path / "result.json").read_text())
     assert on_disk == json.loads(json.dumps(res))
     assert set(on_disk["best"]) == {"pd.kp_alpha", "pd.kd_alpha", "pd.kp_theta", "pd.kd_theta"}

@@ -235,6 +235,37 @@ def draw_scenarios(plant: PlantParams, cfg: FitnessConfig):
     return PlantParams(**fields), x0s
 
 
+_ROLLOUTS: dict = {}
+
+
+def _exact_rollout(rc, controller, sensor):
+    """``one(sample, shared)``: the metrics of one exact rollout, ``sample = (gains, ok,
+    plant, x0)``, a failed design (``ok`` False) counted failed and diverged.
+
+    Its program depends on the rollout settings, the controller and the sensor only (the
+    gains, plant and state are inputs), so one function object serves every problem of
+    the same loop structure and horizon: the device runner, which keys its compiled
+    programs by this function, compiles it once per process, not once per problem."""
+    skey = None if sensor is None else tuple(
+        (np.asarray(v).dtype.str, np.shape(v), np.asarray(v).tobytes()) for v in sensor)
+    try:
+        key = (rc, controller, skey)
+        hash(key)
+    except TypeError:  # an unhashable setting: a fresh function, compiled for this problem
+        key = None
+    if key is None or key not in _ROLLOUTS:
+
+        def one(sample, shared=()):
+            gains, ok, plant, x0 = sample
+            m = simulate(rc, controller, plant, gains, x0, None, sensor).metrics
+            return m._replace(success=m.success & ok, diverged=m.diverged | ~ok)  # a failed design: failed, diverged
+
+        if key is None:
+            return one
+        _ROLLOUTS[key] = one
+    return _ROLLOUTS[key]
+
+
 class Problem:
     """A closed loop, a search space, a plant and a :class:`FitnessConfig`, bound together.
 
@@ -264,12 +295,16 @@ class Problem:
         plants, x0s = draw_scenarios(plant, cfg)
         self.plants = jax.tree_util.tree_map(lambda v: jnp.asarray(v, self.dtype), plants)
         self.x0s = jnp.asarray(x0s, self.dtype)
+        # host copies (the same values): a batch is gathered on the host, not by one small
+        # XLA program per leaf and shape
+        self._scen = jax.tree_util.tree_map(np.asarray, (self.plants, self.x0s))
         self.sensor = loop.sensor
         self._write = design_writer(space, loop._replace(gains=cast_floats(loop.gains, self.dtype)), plant)
         self.devices = list(jax.local_devices() if devices is None else devices)
         self.shard_min = int(shard_min)
         self.preset_name = preset_name
         self._twins: dict = {}
+        self._programs: dict = {}  # compiled programs of this problem that tuners share (tuning.grad)
         self._design = jax.jit(jax.vmap(self.gains_ok))
         self._score = jax.jit(lambda met: self.reduce(self.cost_of(met)).astype(jnp.float64))
 
@@ -314,10 +349,10 @@ class Problem:
         """``(gains, ok)`` of one candidate: ``ok`` False where an LQR/Kalman design failed."""
         return self._write(self.space.to_physical(jnp.asarray(z, self.dtype)))
 
-    def _one(self, sample, shared=()):
-        gains, ok, plant, x0 = sample
-        m = simulate(self.rollout_cfg, self.controller, plant, gains, x0, None, self.sensor).metrics
-        return m._replace(success=m.success & ok, diverged=m.diverged | ~ok)  # a failed design: failed, diverged
+    @property
+    def _one(self):
+        """The exact rollout of one (candidate, scenario) sample: :func:`_exact_rollout`."""
+        return _exact_rollout(self.rollout_cfg, self.controller, self.sensor)
 
     def run_flat(self, fn, batched, min_devices: int | None = None):
         """``fn(sample, ())`` over a flat batch of (candidate, scenario) rollouts on the
@@ -347,9 +382,11 @@ class Problem:
         """Metrics of every (candidate, scenario) pair: leaves of shape ``(N, M)``."""
         z = jnp.asarray(z, self.dtype)
         n, m = z.shape[0], self.m
-        gains, ok = self._design(z)  # one design per candidate, shared by its M scenarios
+        design = self._design(z)  # one design per candidate, shared by its M scenarios
+        if not any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(design)):  # on the host
+            design = jax.tree_util.tree_map(np.asarray, design)
         cidx, sidx = np.repeat(np.arange(n), m), np.tile(np.arange(m), n)
-        batched = jax.tree_util.tree_map(lambda a: a[cidx], (gains, ok)) + self.scenarios(sidx)
+        batched = jax.tree_util.tree_map(lambda a: a[cidx], design) + self.scenarios(sidx)
         return jax.tree_util.tree_map(lambda v: v.reshape((n, m)), self.run_flat(self._one, batched))
 
     def computed(self, n: int) -> int:
@@ -359,7 +396,8 @@ class Problem:
 
     def scenarios(self, sidx):
         """``(plants, x0s)`` of the scenarios ``sidx`` (a leading axis)."""
-        return jax.tree_util.tree_map(lambda a: a[sidx], self.plants), self.x0s[sidx]
+        plants, x0s = self._scen
+        return jax.tree_util.tree_map(lambda a: a[sidx], plants), x0s[sidx]
 
     def costs(self, z):
         """Per-rollout costs ``(N, M)``."""

@@ -290,6 +290,45 @@ def smooth_cost(problem: Problem, z, plant, x0, *, surrogate: Surrogate = Surrog
 # ------------------------------------------------------------------ the optimizer
 
 
+def _rollout_grad(problem: Problem, mode: str, segment: int, surrogate: Surrogate, sample, shared=()):
+    """``(cost, d cost / d z)`` of one (start, scenario) rollout (the device runner's ``fn``)."""
+    zi, plant, x0 = sample
+    if mode == "reverse":
+        return jax.value_and_grad(
+            lambda zz: smooth_cost(problem, zz, plant, x0, surrogate=surrogate, segment=segment))(zi)
+
+    def f(zz):
+        return smooth_cost(problem, zz, plant, x0, surrogate=surrogate, segment=None)
+
+    # forward mode: one jvp per coordinate, the primal computed once
+    basis = jnp.eye(zi.shape[0], dtype=zi.dtype)
+    return jax.vmap(lambda t: jax.jvp(f, (zi,), (t,)), out_axes=(None, 0))(basis)
+
+
+def _reduce_grad(problem: Problem, w, costs, gz):
+    """Per-start loss ``(S,)`` (the problem's reduction of the ``(S, M)`` costs) and its
+    gradient in ``w`` from the per-rollout costs and their gradients in ``z``."""
+    s, m = w.shape[0], problem.m
+    z = jax.nn.sigmoid(w)
+    costs = costs.reshape(s, m).astype(jnp.float64)
+    gz = gz.reshape(s, m, -1).astype(jnp.float64)
+    loss, dl_dc = jax.vmap(jax.value_and_grad(problem.reduce))(costs)  # (S,), (S, M)
+    g_z = jnp.einsum("sm,smd->sd", dl_dc, gz)
+    return loss, g_z * z * (1.0 - z)  # chain rule through z = sigmoid(w)
+
+
+@functools.cache
+def _adam(clip: float, learning_rate: float):
+    """``(optimizer, jitted update)``: clipping then Adam, one per process and settings."""
+    opt = optax.chain(optax.clip_by_global_norm(clip), optax.adam(learning_rate))
+
+    def update(w, state, g):
+        upd, state = jax.vmap(opt.update)(g, state, w)
+        return optax.apply_updates(w, upd), state
+
+    return opt, jax.jit(update)
+
+
 class GradState(NamedTuple):
     """w (S, d): unconstrained coordinates of the S starts; opt: the optax state (batched
     over starts); step: completed steps (int32); best_z (d,), best_fitness (): the best
@@ -312,33 +351,17 @@ class Tuner:
 
     def __init__(self, problem: Problem, cfg: GradConfig = GradConfig()):
         self.problem, self.cfg = problem, cfg
-        self.opt = optax.chain(optax.clip_by_global_norm(cfg.clip), optax.adam(cfg.learning_rate))
-        self._reduce = jax.jit(self._reduce_grad)
-        self._update = jax.jit(self._adam)
-
-    def _one(self, sample, shared=()):
-        """``(cost, d cost / d z)`` of one (start, scenario) rollout."""
-        zi, plant, x0 = sample
-        p, cfg = self.problem, self.cfg
-        if cfg.mode == "reverse":
-            return jax.value_and_grad(
-                lambda zz: smooth_cost(p, zz, plant, x0, surrogate=cfg.surrogate, segment=cfg.segment))(zi)
-
-        def f(zz):
-            return smooth_cost(p, zz, plant, x0, surrogate=cfg.surrogate, segment=None)
-
-        # forward mode: one jvp per coordinate, the primal computed once
-        basis = jnp.eye(zi.shape[0], dtype=zi.dtype)
-        return jax.vmap(lambda t: jax.jvp(f, (zi,), (t,)), out_axes=(None, 0))(basis)
-
-    def _reduce_grad(self, w, costs, gz):
-        s, m = w.shape[0], self.problem.m
-        z = jax.nn.sigmoid(w)
-        costs = costs.reshape(s, m).astype(jnp.float64)
-        gz = gz.reshape(s, m, -1).astype(jnp.float64)
-        loss, dl_dc = jax.vmap(jax.value_and_grad(self.problem.reduce))(costs)  # (S,), (S, M)
-        g_z = jnp.einsum("sm,smd->sd", dl_dc, gz)
-        return loss, g_z * z * (1.0 - z)  # chain rule through z = sigmoid(w)
+        self.opt, self._update = _adam(cfg.clip, cfg.learning_rate)
+        # the programs depend on the problem and the differentiation settings only: every
+        # Tuner of the same problem and settings (seeds, resumes, refinements) shares them
+        progs = problem._programs
+        key = ("grad-one", cfg.mode, cfg.segment, cfg.surrogate)
+        if key not in progs:
+            progs[key] = functools.partial(_rollout_grad, problem, cfg.mode, cfg.segment, cfg.surrogate)
+        self._one = progs[key]
+        if "grad-reduce" not in progs:
+            progs["grad-reduce"] = jax.jit(functools.partial(_reduce_grad, problem))
+        self._reduce = progs["grad-reduce"]
 
     def loss_and_grad(self, w):
         """Per-start surrogate loss ``(S,)`` and its gradient in ``w``, all starts x scenarios as one flat batch."""
@@ -363,10 +386,6 @@ class Tuner:
         state = GradState(w=w, opt=jax.vmap(self.opt.init)(w), step=jnp.zeros((), jnp.int32), best_z=z0[i],
                           best_fitness=f[i])  # fmt: skip
         return state, f
-
-    def _adam(self, w, opt, g):
-        upd, opt = jax.vmap(self.opt.update)(g, opt, w)
-        return optax.apply_updates(w, upd), opt
 
     def run(self, state: GradState, n: int):
         """``n`` steps, then an exact scoring of every start. Records per step:

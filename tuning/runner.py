@@ -8,6 +8,13 @@ candidates' rollouts on the device runner (:class:`ripjax.parallel.DeviceMap`, b
 same on any device count) and a jitted ``tell``. Between chunks the host reports progress
 (``progress_fn(generation, metrics)``) and writes the checkpoint.
 
+Programs. Within a process, runs reuse compiled programs without tracing them again: the
+exact rollout program is shared by every problem of the same loop structure, sample time
+and horizon (gains, plants and start states are its inputs: :func:`tuning.fitness._exact_rollout`),
+the GA's and CMA-ES's ask/tell by every run of the same settings, and the gradient
+tuner's programs by every run on the same problem (seeds, resumes, refinements). A run
+that only reuses programs reports ``compile_s = 0``.
+
 Timing. ``compile_s`` is the time JAX spent tracing, lowering and compiling during the run
 (from its monitoring events; with JAX's persistent compilation cache on, a repeated run
 only loads the programs); ``compute_s`` the rest of the time spent in the tuner
@@ -31,6 +38,7 @@ Output directory (``out_dir``):
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -164,10 +172,17 @@ def _records(recs: list[dict]) -> dict:
     return {k: [np.asarray(r[k]) for r in recs] for k in (recs[0] if recs else {})}
 
 
+# The methods' host-side steps, jitted once per process with the settings static: runs of
+# the same settings and shapes (seeds, resumes, other problems) reuse the compiled programs.
+_GA_ASK = jax.jit(ga_mod.ask, static_argnums=1)
+_GA_TELL = jax.jit(lambda s, c, f, k: (lambda n: (n, ga_mod.record(n)))(ga_mod.tell(s, c, f, k)))
+_CMA_ASK = jax.jit(cma_mod.ask, static_argnums=1)
+_CMA_TELL = jax.jit(cma_mod.tell, static_argnums=1)
+
+
 def _ga(problem: Problem, cfg: ga_mod.GAConfig, key, z0) -> Method:
     m, dim = problem.m, problem.dim
-    ask = jax.jit(lambda s: ga_mod.ask(s, cfg))
-    tell = jax.jit(lambda s, c, f, k: (lambda n: (n, ga_mod.record(n)))(ga_mod.tell(s, c, f, k)))
+    ask, tell = (lambda s: _GA_ASK(s, cfg)), _GA_TELL
 
     def start():
         if z0 is not None and np.shape(z0) != (cfg.pop_size, dim):
@@ -204,8 +219,10 @@ def _ga(problem: Problem, cfg: ga_mod.GAConfig, key, z0) -> Method:
 
 def _cmaes(problem: Problem, cfg: cma_mod.CMAESConfig, key) -> Method:
     m = problem.m
-    ask = jax.jit(lambda s: cma_mod.ask(s, cfg))
-    tell = jax.jit(lambda s, z, f, pend: cma_mod.tell(s, cfg, z, f, pend))
+    # ask and tell use the population size and sigma_init only (tuning.cmaes.strategy): runs
+    # that differ in generations or mean_init share their programs
+    step_cfg = dataclasses.replace(cfg, generations=0, mean_init=None)
+    ask, tell = (lambda s: _CMA_ASK(s, step_cfg)), (lambda s, z, f, pend: _CMA_TELL(s, step_cfg, z, f, pend))
     template = cma_mod.init(key, cfg, problem.dim)
 
     def start():
