@@ -64,13 +64,17 @@ def test_finds_the_global_minimum_of_rastrigin():
 def test_best_fitness_is_monotone_and_elites_survive(selection):
     cfg = ga.GAConfig(pop_size=16, generations=30, selection=selection, mutation_scale=0.5)
     f = lambda z: rastrigin(z[:, :2])  # noqa: E731
-    s0 = jax.jit(lambda k: ga.init(k, cfg, 3, f))(jax.random.key(1))
-    s, rec = jax.jit(lambda s: ga.run(s, cfg, f, 30))(s0)
+
+    @jax.jit  # one program: the initial population, its next generation, 30 generations
+    def runs(k):
+        s0 = ga.init(k, cfg, 3, f)
+        return s0, ga.step(s0, cfg, f)[0], ga.run(s0, cfg, f, 30)
+
+    s0, s1, (s, rec) = runs(jax.random.key(1))
     b = np.asarray(rec["best"])
     assert np.all(np.diff(b) <= 0.0)
     assert b[0] <= float(jnp.min(s0.fitness))
     # the elites of one generation are the first rows of the next, fitness unchanged
-    s1, _ = jax.jit(lambda s: ga.step(s, cfg, f))(s0)
     order = np.argsort(np.asarray(s0.fitness), kind="stable")[: cfg.n_elite]
     np.testing.assert_array_equal(np.asarray(s1.population[: cfg.n_elite]), np.asarray(s0.population)[order])
     np.testing.assert_allclose(np.asarray(s1.fitness), np.asarray(f(s1.population)), rtol=1e-13)
@@ -91,7 +95,7 @@ def test_stochastic_uniform_selection_follows_rank_expectations():
     fit = jnp.array([5.0, 1.0, 3.0, 9.0, 0.5, 7.0, 2.0, 8.0, 4.0, 6.0])
     n = 26
     keys = jax.random.split(jax.random.key(0), 4000)
-    idx = jax.vmap(lambda k: ga._select(k, cfg, fit, n))(keys)
+    idx = jax.jit(jax.vmap(lambda k: ga._select(k, cfg, fit, n)))(keys)
     counts = np.stack([(np.asarray(idx) == i).sum(1) for i in range(10)], 1).mean(0)
     rank = np.argsort(np.argsort(np.asarray(fit))) + 1
     e = n * (1 / np.sqrt(rank)) / np.sum(1 / np.sqrt(np.arange(1, 11)))
