@@ -26,11 +26,17 @@ def loop(plant):
     return build("pd+lqr", plant, preset_name="rotpen")
 
 
+_ROLLOUT = {}
+
+
 def _exact_cost(plant, gains_cfg, x0, cfg):
     """Cost by hand: build the loop with these settings, roll it out, apply the penalty."""
     cl = build("pd+lqr", plant, {"pd": gains_cfg}, preset_name="rotpen")
     rc = RolloutConfig(duration=cfg.duration, dt=cfg.dt, ctrl_every=2)
-    m = rollout(plant, cl.controller, cl.gains, jnp.asarray(x0), rc).metrics
+    key = (plant, rc, cl.controller)  # one jitted rollout per loop structure: the gains are its argument
+    if key not in _ROLLOUT:
+        _ROLLOUT[key] = jax.jit(lambda g, x: rollout(plant, cl.controller, g, x, rc).metrics)
+    m = _ROLLOUT[key](cl.gains, jnp.asarray(x0))
     j = float(m.iae_alpha) + (0.0 if bool(m.success) else math.pi * cfg.duration)
     return j + (math.pi * cfg.duration if bool(m.diverged) else 0.0), m
 
