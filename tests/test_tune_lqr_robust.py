@@ -24,13 +24,20 @@ def _load():
 
 
 def _robust_fitness(loop, prob):
-    """Mean over the problem's scenarios of IAE(alpha) + pi T [not success] + pi T [diverged]."""
+    """``fitness(gains)``: mean over the problem's scenarios of IAE(alpha) + pi T [not success]
+    + pi T [diverged] of ``loop``'s controller with ``gains``, plain rollouts (one jitted
+    program for every loop of this structure: the gains are its argument)."""
     rc = prob.rollout_cfg
-    met = jax.vmap(lambda p, x: simulate(rc, loop.controller, p, loop.gains, x, None, loop.sensor).metrics)(
-        prob.plants, prob.x0s)
+    run = jax.jit(jax.vmap(lambda p, x, g: simulate(rc, loop.controller, p, g, x, None, loop.sensor).metrics,
+                           in_axes=(0, 0, None)))  # fmt: skip
     t = prob.cfg.duration
-    j = np.asarray(met.iae_alpha) + np.pi * t * (~np.asarray(met.success)) + np.pi * t * np.asarray(met.diverged)
-    return float(j.mean())
+
+    def fitness(gains):
+        met = run(prob.plants, prob.x0s, gains)
+        j = np.asarray(met.iae_alpha) + np.pi * t * (~np.asarray(met.success)) + np.pi * t * np.asarray(met.diverged)
+        return float(j.mean())
+
+    return fitness
 
 
 def test_quick_mode_scores_match_loops_built_with_python_control(tmp_path):
@@ -40,10 +47,12 @@ def test_quick_mode_scores_match_loops_built_with_python_control(tmp_path):
     assert saved["summary"] == res["summary"] and saved["quick"]
     tuned, default, z0, loop = mod.problems(res["robust"], res["duration_s"])
     plant = ripjax.preset(mod.PRESET)
-    assert np.isclose(_robust_fitness(loop, tuned), res["default"]["fitness"], rtol=1e-9, atol=0)
+    fitness = _robust_fitness(loop, tuned)
+    assert np.isclose(fitness(loop.gains), res["default"]["fitness"], rtol=1e-9, atol=0)
     for method in ("cmaes", "ga"):
         run = res["runs"][method][0]
         cfg = tuned_config(loop.config, run["best"])
         mine = build(mod.CONTROLLER, plant, cfg, preset_name=mod.PRESET)
-        assert np.isclose(_robust_fitness(mine, tuned), run["fitness"], rtol=1e-6, atol=0), method
+        assert mine.controller == loop.controller and mine.config["sensor"] == loop.config["sensor"]  # one program
+        assert np.isclose(fitness(mine.gains), run["fitness"], rtol=1e-6, atol=0), method
         assert run["rollouts"] == res["summary"][method]["rollouts"]
