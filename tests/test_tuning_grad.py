@@ -89,7 +89,9 @@ def test_sharp_surrogate_is_the_exact_loop(name, space, x0, z):
     plant = jax.tree_util.tree_map(lambda a: a[0], prob.plants)
     sharp = Surrogate(saturation_sharpness=1e6, sign_eps=1e-8, mode_tau=1e-8, energy_tau=1e-8)
     z = np.asarray(z)
-    smooth = float(jax.jit(lambda zz: smooth_cost(prob, zz, plant, prob.x0s[0], surrogate=sharp, segment=None))(z))
+    # plant and x0 as arguments: the cases of one loop and space share the program
+    smooth = float(jax.jit(lambda zz, pl, x: smooth_cost(prob, zz, pl, x, surrogate=sharp, segment=None))(
+        z, plant, prob.x0s[0]))  # fmt: skip
     exact = float(prob.metrics(z[None]).iae_alpha[0, 0])
     assert smooth == pytest.approx(exact, rel=1e-6)
 
@@ -121,26 +123,30 @@ def test_bad_settings(kw, words):
 
 
 
-def _device_results(out: str):
+def _device_results(out: str, n_devices: int | None = None):
     """Fitness of 6 candidates and the gradient of 3 starts, 8 scenarios each (48 and 24
-    rollouts: more than one device's 16 lanes), on all of this process's devices."""
+    rollouts: more than one device's 16 lanes), on the first ``n_devices`` of this
+    process's devices (default: all of them)."""
     import jax
 
     from ripjax.parallel import layout
 
+    devs = jax.local_devices()[:n_devices]
     p = ripjax.preset("rotpen")
     sp = SearchSpace((Setting("pd.kp_theta", 1.0, 30.0, "log"), Setting("pd.kd_theta", 0.01, 3.0, "log"),
                       Setting("pd.kp_alpha", 0.01, 3.0, "log"), Setting("pd.kd_alpha", 0.01, 1.0, "log")))  # fmt: skip
     prob = Problem(build("pd+lqr", p, preset_name="rotpen"), sp, p,
                    FitnessConfig(duration=0.2, x0=(0.0, 0.0, 0.3, 1.0), robust=8, dtype="float32"),
-                   preset_name="rotpen", shard_min=1)  # fmt: skip
-    assert layout(48, len(prob.devices))[0] == len(prob.devices) == jax.device_count()
+                   preset_name="rotpen", devices=devs, shard_min=1)  # fmt: skip
+    assert layout(48, len(prob.devices))[0] == len(prob.devices) == len(devs)
     z = np.random.default_rng(0).uniform(0.1, 0.9, (6, 4))
     loss, g = Tuner(prob, GradConfig(starts=3)).loss_and_grad(jnp.asarray(np.log(z[:3]) - np.log1p(-z[:3])))
     np.savez(out, fitness=np.asarray(prob.fitness(z)), loss=np.asarray(loss), grad=np.asarray(g))
 
 
 def test_fitness_and_gradient_are_bitwise_the_same_on_1_and_2_devices(tmp_path):
+    """The 2-device run in a child process (the device count is fixed when JAX starts); the
+    1-device run here, on this process's first device, while the child runs."""
     import os
     import subprocess
     import sys
@@ -148,14 +154,21 @@ def test_fitness_and_gradient_are_bitwise_the_same_on_1_and_2_devices(tmp_path):
 
     root = Path(__file__).resolve().parents[1]
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": os.pathsep.join([str(root), str(root / "tests")])}
-    res = {}
-    for n in (1, 2):
-        flags = " ".join(f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f)
-        env["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
-        code = f"import test_tuning_grad as t; t._device_results({str(tmp_path / f'{n}.npz')!r})"
-        r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
-        assert r.returncode == 0, r.stderr[-3000:]
-        res[n] = dict(np.load(tmp_path / f"{n}.npz"))
+    flags = " ".join(f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f)
+    env["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count=2".strip()
+    code = ("import jax, test_tuning_grad as t; assert jax.device_count() == 2, jax.devices(); "
+            f"t._device_results({str(tmp_path / '2.npz')!r})")  # fmt: skip
+    child = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True)  # fmt: skip
+    try:
+        _device_results(str(tmp_path / "1.npz"), 1)
+        _, err = child.communicate(timeout=600)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.communicate()
+    assert child.returncode == 0, err[-3000:]
+    res = {n: dict(np.load(tmp_path / f"{n}.npz")) for n in (1, 2)}
     assert np.all(np.isfinite(res[1]["grad"])) and np.linalg.norm(res[1]["grad"]) > 0
     for k in ("fitness", "loss", "grad"):
         np.testing.assert_array_equal(res[2][k], res[1][k], err_msg=k)
