@@ -128,12 +128,20 @@ def make_problem(name: str, quick: bool):
     return prob, target_loop
 
 
+_TARGET_RUNS: dict = {}
+
+
 def target_fitness(loop, prob: Problem) -> dict:
     """Fitness of ``loop``'s own gains on ``prob``'s scenarios, by plain rollouts:
     mean over scenarios of ``sum w_k m_k + P_fail [not success] + P_div [diverged]``."""
     rc = prob.rollout_cfg
-    met = jax.jit(jax.vmap(lambda p, x: simulate(rc, loop.controller, p, loop.gains, x, None, loop.sensor).metrics))(
-        prob.plants, prob.x0s)  # fmt: skip
+    # the gains are an argument, not constants: every loop of one structure (controller,
+    # sensor, horizon) runs the one jitted program
+    key = (rc, loop.controller, json.dumps(loop.config.get("sensor"), sort_keys=True, default=str))
+    if key not in _TARGET_RUNS:
+        _TARGET_RUNS[key] = jax.jit(jax.vmap(
+            lambda p, x, g: simulate(rc, loop.controller, p, g, x, None, loop.sensor).metrics, in_axes=(0, 0, None)))
+    met = _TARGET_RUNS[key](prob.plants, prob.x0s, loop.gains)
     c = prob.cfg
     j = sum(w * np.asarray(getattr(met, k)) for k, w in c.weights)
     j = j + c.p_fail * (~np.asarray(met.success)) + c.p_div * np.asarray(met.diverged)

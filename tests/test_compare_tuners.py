@@ -107,15 +107,16 @@ def test_committed_results_reproduce_where_cheap():
     mod = _load()
     com = json.loads(COMMITTED.read_text())
     assert not com["quick"] and com["seeds"] == 10
+    probs = {}
     for name, pr in com["problems"].items():
         assert pr["plan"] == mod.plan(name, False), name  # the committed numbers are this script's budgets
         assert set(pr["summary"]) == set(mod.METHODS)
         assert all(len(pr["runs"][m]) == 10 for m in pr["runs"])
-        prob, tloop = mod.make_problem(name, False)
-        if name != "b":  # (b): 64 plants, 3 s; (a), (c): one rollout
+        if name != "b":  # (b): 64 plants, 3 s (not built: its scenario draw compiles); (a), (c): one rollout
+            prob, tloop = probs[name] = mod.make_problem(name, False)
             assert mod.target_fitness(tloop, prob)["fitness"] == pytest.approx(pr["target"]["fitness"], rel=1e-9)
     if "a" in com["problems"]:
-        prob, _ = mod.make_problem("a", False)
+        prob, _ = probs["a"]
         run = mod.run_one(prob, "ga", mod.plan("a", False), 0)
         assert run["fitness"] == pytest.approx(com["problems"]["a"]["runs"]["ga"][0]["fitness"], rel=1e-9)
         assert run["rollouts"] == com["problems"]["a"]["runs"]["ga"][0]["rollouts"]
