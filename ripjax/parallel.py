@@ -160,6 +160,47 @@ def _pool(n: int) -> ThreadPoolExecutor:
     return _POOL[0]
 
 
+def _retarget(compiled, device):
+    """``compiled`` (a one-device executable) loaded for ``device`` without compiling again,
+    or ``None`` where that is not possible.
+
+    An XLA CPU executable is bound to the device it was compiled for, and compiling the
+    same program again for each device costs the full compilation each time (seconds).
+    The machine code does not depend on the device, so the executable is serialized and
+    loaded back with ``device`` in its device assignment (what JAX's persistent cache does
+    when it loads an entry; milliseconds): the same binary, hence bitwise the same results
+    on every device. Uses JAX internals (``jax.experimental.serialize_executable``'s
+    unpickler, ``jax._src.compiler.get_compile_options``); any failure returns ``None`` and
+    the caller compiles for ``device`` as before.
+    """
+    try:
+        import io
+
+        from jax._src import compiler
+        from jax._src.lib import xla_client as xc
+        from jax.experimental import serialize_executable as se
+
+        payload, in_tree, out_tree = se.serialize(compiled)
+        backend = device.client
+
+        class _Unpickler(se._JaxPjrtUnpickler):
+            def persistent_load(self, pid):
+                if pid[0] == "device":  # the one device of the assignment and the shardings
+                    return device
+                if pid[0] == "exec":
+                    opts = compiler.get_compile_options(1, 1, device_assignment=np.array([[device.id]]), backend=backend)
+                    return backend.deserialize_executable(pid[1], xc.DeviceList((device,)), opts)
+                return super().persistent_load(pid)
+
+        unloaded, args_info, no_kwargs = _Unpickler(io.BytesIO(payload), backend, [device]).load()
+        out = jax.stages.Compiled(unloaded.load(), [], in_tree.unflatten(args_info), out_tree, no_kwargs=no_kwargs)
+        if out._executable.xla_executable.local_devices() != [device]:  # not where it was asked to be: compile
+            return None
+        return out
+    except Exception:  # internals moved (another JAX version), or a backend without serialization
+        return None
+
+
 def _traced(tree) -> bool:
     return any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(tree))
 
@@ -218,12 +259,26 @@ class DeviceMap:
             (v.shape, str(v.dtype), getattr(v, "weak_type", False)) for v in jax.tree_util.tree_leaves((args[0], self.shared[0])))  # fmt: skip
         ck = (fn if key is None else key, self.per, self.n_blk, sig, opts and opts["xla_cpu_prefer_vector_width"])
         todo = [(d, a, s) for d, a, s in zip(self.devs, args, self.shared) if (ck, d) not in _COMPILED]
-        if todo:  # the same program, lowered and compiled for each device not compiled for yet
+        if todo:  # the same program for each device that has none yet: compiled once, then retargeted
             prog = _program(fn, self.n_blk)
-            low = [jax.jit(prog, in_shardings=SingleDeviceSharding(d), out_shardings=SingleDeviceSharding(d))
-                   .lower(a, s) for d, a, s in todo]  # fmt: skip
-            # concurrently: XLA compiles without the GIL
-            for (d, _, _), c in zip(todo, _pool(len(low)).map(lambda lo: lo.compile(compiler_options=opts), low)):
+
+            def compile_for(d, a, s):
+                return (jax.jit(prog, in_shardings=SingleDeviceSharding(d), out_shardings=SingleDeviceSharding(d))
+                        .lower(a, s).compile(compiler_options=opts))  # fmt: skip
+
+            src = next((_COMPILED[(ck, d)] for d in devs if (ck, d) in _COMPILED), None)
+            if src is None:
+                src = _COMPILED[(ck, todo[0][0])] = compile_for(*todo[0])
+                todo = todo[1:]
+            left = []
+            for d, a, s in todo:
+                c = _retarget(src, d)
+                if c is None:
+                    left.append((d, a, s))
+                else:
+                    _COMPILED[(ck, d)] = c
+            # where retargeting is not possible: compiled for each device, concurrently (XLA compiles without the GIL)
+            for (d, _, _), c in zip(left, _pool(max(1, len(left))).map(lambda t: compile_for(*t), left)):
                 _COMPILED[(ck, d)] = c
             while len(_COMPILED) > 64:
                 _COMPILED.pop(next(iter(_COMPILED)))

@@ -6,6 +6,7 @@ run on whatever devices the test session has (one, usually).
 """
 
 import os
+import pickle
 import subprocess
 import sys
 import warnings
@@ -38,56 +39,78 @@ def _assert_same(a, b, rtol=1e-12):
 
 
 def _cases():
-    """(args, kwargs) of rollout_batch calls covering every kind of batched argument."""
+    """``(args, kwargs, of)`` of rollout_batch calls covering every kind of batched argument;
+    ``of = (j, b)``: the reference is case ``j``'s, its first ``b`` samples (rollout_batch's
+    samples are independent: one compiled reference serves the three batch sizes)."""
     p = ripjax.preset("qube2-courseware")
     cfg = ripjax.RolloutConfig(duration=0.2)
     out = []
     # x0 batched, odd sizes (padding), float64 and float32
     ctrl, gains = ripjax.parse_input_spec("const:1.5", 0.2)
-    for b in (1, 7, 40):  # 40: more than one device's 16 lanes (split over the devices)
-        x0 = np.zeros((b, 4))
-        x0[:, 2] = np.linspace(0.1, 3.1, b)
-        out.append(((p, ctrl, gains, x0, cfg), {}))
+    x0 = np.zeros((40, 4))  # 40: more than one device's 16 lanes (split over the devices)
+    x0[:, 2] = np.linspace(0.1, 3.1, 40)
+    out.append(((p, ctrl, gains, x0, cfg), {}, None))
+    for b in (1, 7):
+        out.append(((p, ctrl, gains, x0[:b], cfg), {}, (0, b)))
     x0 = np.zeros((6, 4), np.float32)
     x0[:, 2] = np.linspace(-3.0, 3.0, 6)
-    out.append(((p, ctrl, gains, x0, cfg), {}))
-    # params and gains batched, x0 shared
-    pb = p._replace(m_p=np.linspace(0.02, 0.03, 5), b_a=np.full(5, p.b_a))
-    ctrl, _ = ripjax.parse_input_spec("sine:1@2", 0.2)
-    gains = {"amp": np.linspace(0.5, 2.0, 5), "freq": 2.0}
-    base = {"gains_base": {"amp": 1.0, "freq": 2.0}}
-    out.append(((pb, ctrl, gains, np.array([0.0, 0.0, 0.3, 0.0]), cfg), base))
+    out.append(((p, ctrl, gains, x0, cfg), {}, None))
     # sensor noise: each sample keeps its own key; a trajectory is kept
+    ctrl, _ = ripjax.parse_input_spec("sine:1@2", 0.2)
     sensor = Sensor(noise_std=np.tile([1e-3, 1e-3], (3, 1)), counts_per_rev=2048.0)
     cfg_t = ripjax.RolloutConfig(duration=0.2, save_every=10)
     kw = {"sensor": sensor, "key": jax.random.key(7)}
-    out.append(((p, ctrl, {"amp": 1.0, "freq": 2.0}, np.zeros((3, 4)), cfg_t), kw))
-    # a diverging batch (no back-EMF, tiny resistance: the arm spins past theta_dot_max):
-    # the flags, times and frozen states must match too
-    ctrl, gains = ripjax.parse_input_spec("const:10", 0.2)
-    pd = p._replace(k_m=np.array([p.k_m, 1e-6, p.k_m]), R_m=np.array([p.R_m, 1e-3, p.R_m]))
-    out.append(((pd, ctrl, gains, np.zeros(4), cfg), {}))
+    out.append(((p, ctrl, {"amp": 1.0, "freq": 2.0}, np.zeros((3, 4)), cfg_t), kw, None))
+    # params and gains batched, x0 shared; sample 1 diverges (no back-EMF, tiny resistance, 10 V:
+    # the arm spins past theta_dot_max): the flags, times and frozen states must match too
+    pb = p._replace(m_p=np.linspace(0.02, 0.03, 5), b_a=np.full(5, p.b_a), k_m=np.array([p.k_m, 1e-6, p.k_m, p.k_m, p.k_m]),
+                    R_m=np.array([p.R_m, 1e-3, p.R_m, p.R_m, p.R_m]))  # fmt: skip
+    amp = np.linspace(0.5, 2.0, 5)
+    amp[1] = 10.0
+    base = {"gains_base": {"amp": 1.0, "freq": 2.0}}
+    out.append(((pb, ctrl, {"amp": amp, "freq": 2.0}, np.array([0.0, 0.0, 0.3, 0.0]), cfg), base, None))
     return out
 
 
-def _check_all():
-    """Sharded vs plain rollout_batch on every case; chunked and at default width on two."""
-    for i, (args, kw) in enumerate(_cases()):
-        ref = ripjax.rollout_batch(*args, **kw)
+def _references():
+    """rollout_batch's results (NumPy) for every case of :func:`_cases`."""
+    refs = []
+    for args, kw, of in _cases():
+        if of is None:
+            refs.append(jax.tree_util.tree_map(np.asarray, ripjax.rollout_batch(*args, **kw)))
+        else:
+            refs.append(jax.tree_util.tree_map(lambda v, b=of[1]: v[:b], refs[of[0]]))
+    return refs
+
+
+def _check_all(refs):
+    """Sharded vs plain rollout_batch (``refs``, :func:`_references`) on every case; chunked and
+    at default width on two."""
+    for i, ((args, kw, _), ref) in enumerate(zip(_cases(), refs)):
         rtol = 1e-5 if np.asarray(args[3]).dtype == np.float32 else 1e-12
         _assert_same(ref, sharded_rollout_batch(*args, **kw), rtol)
-        if i in (1, 4):  # 7 samples; the sensor case with a trajectory
+        if i in (2, 4):  # 7 samples; the sensor case with a trajectory
             _assert_same(ref, sharded_rollout_batch(*args, **kw, chunk_size=2, vector_width=None), rtol)
 
 
-def test_sharded_matches_rollout_batch_on_this_process_devices():
-    _check_all()
+@pytest.fixture(scope="module")
+def references(tmp_path_factory):
+    """The references, computed once in this process and pickled for the device-count children
+    (rollout_batch is a one-device program: the children need not compile it again)."""
+    refs = _references()
+    path = tmp_path_factory.mktemp("parallel") / "refs.pkl"
+    path.write_bytes(pickle.dumps(refs))
+    return refs, path
+
+
+def test_sharded_matches_rollout_batch_on_this_process_devices(references):
+    _check_all(references[0])
 
 
 def test_diverging_case_really_diverges():
-    (args, kw) = _cases()[-1]
+    (args, kw, _) = _cases()[-1]
     res = sharded_rollout_batch(*args, **kw)
-    assert np.asarray(res.metrics.diverged).tolist() == [False, True, False]
+    assert np.asarray(res.metrics.diverged).tolist() == [False, True, False, False, False]
 
 
 def _run_with_devices(n: int, code: str) -> subprocess.CompletedProcess:
@@ -100,11 +123,11 @@ def _run_with_devices(n: int, code: str) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.parametrize("n", [2])  # 4 devices: tests/test_sweep_scale.py runs the same runner on 4
-def test_sharded_matches_rollout_batch_on_n_devices(n):
+def test_sharded_matches_rollout_batch_on_n_devices(n, references):
     code = (
-        "import jax, test_parallel as t\n"
+        "import jax, pickle, test_parallel as t\n"
         f"assert jax.device_count() == {n}, jax.devices()\n"
-        "t._check_all()\n"
+        f"t._check_all(pickle.loads(open({str(references[1])!r}, 'rb').read()))\n"
         "print('ok')\n"
     )
     r = _run_with_devices(n, code)
