@@ -1,8 +1,9 @@
 """Scale-out: a sweep gives bitwise the same per-sample results on 1, 2 and 4 CPU devices, and
 a 2-process ``jax.distributed`` run on loopback gives the single-process result.
 
-The device count of JAX's CPU backend is fixed when JAX starts, so every run is a
-subprocess with ``XLA_FLAGS=--xla_force_host_platform_device_count=N``. The closed loop
+The device count of JAX's CPU backend is fixed when JAX starts, so the multi-device runs are
+a subprocess with ``XLA_FLAGS=--xla_force_host_platform_device_count=4`` (2 and 4 devices in
+the one process); the one-device reference runs in this process. The closed loop
 (LQG at 1 ms) is designed once here and handed to the workers pickled, so that they do not
 repeat the design. Every device compiles the sweep program, so the distribution here
 leaves out sensor noise (its RNG inside the time loop doubles the compile time);
@@ -46,11 +47,8 @@ N, CHUNK, BLOCK, SEED, DURATION = 300, 256, 64, 11, 0.3
 TIMEOUT = 240
 
 
-def _worker(setup: str, out: str, coordinator: str | None = None, process_id: int = 0) -> None:
-    """Run in a subprocess: the sweep of ``setup`` (a pickle) into ``out``."""
-    if coordinator is not None:
-        jax.distributed.initialize(coordinator_address=coordinator, num_processes=2, process_id=process_id,
-                                   initialization_timeout=120)  # fmt: skip
+def _sweep(setup: str, out: str, devices=None):
+    """The sweep of ``setup`` (a pickle) into ``out`` on ``devices`` (default: all local)."""
     from ripjax.closed_loop import ClosedLoop
     from ripjax.controllers.lqg import lqg_controller
     from ripjax.distributions import load_dist
@@ -60,13 +58,32 @@ def _worker(setup: str, out: str, coordinator: str | None = None, process_id: in
         s = pickle.load(f)
     cl = ClosedLoop(name="lqg", controller=lqg_controller(), gains=s["gains"], ctrl_dt=s["ctrl_dt"],
                     sensor=s["sensor"], config={})  # fmt: skip
-    res = run_sweep(cl, ripjax.preset("qube2"), load_dist(s["dist"]), n=N, chunk=CHUNK, block=BLOCK,
-                    seed=SEED, duration=DURATION, out=out, plot=False)  # fmt: skip
-    if res is not None:
-        t = res["timing"]
-        print(f"ok devices={t['devices_per_process']} processes={t['processes']} chunks={t['chunks']}")
-    else:
-        print("ok (not process 0)")
+    return run_sweep(cl, ripjax.preset("qube2"), load_dist(s["dist"]), n=N, chunk=CHUNK, block=BLOCK,
+                     seed=SEED, duration=DURATION, out=out, plot=False, devices=devices)  # fmt: skip
+
+
+def _ok(res) -> str:
+    if res is None:
+        return "ok (not process 0)"
+    t = res["timing"]
+    return f"ok devices={t['devices_per_process']} processes={t['processes']} chunks={t['chunks']}"
+
+
+def _worker(setup: str, out: str, coordinator: str | None = None, process_id: int = 0) -> None:
+    """Run in a subprocess: the sweep of ``setup`` into ``out`` (with ``coordinator``: one of two
+    ``jax.distributed`` processes)."""
+    if coordinator is not None:
+        jax.distributed.initialize(coordinator_address=coordinator, num_processes=2, process_id=process_id,
+                                   initialization_timeout=120)  # fmt: skip
+    print(_ok(_sweep(setup, out)))
+
+
+def _worker_devices(setup: str, out: str, counts) -> None:
+    """Run in a subprocess with ``max(counts)`` devices: the sweep on the first ``n`` devices into
+    ``out + str(n)`` for each ``n`` (one process start for every device count)."""
+    assert jax.device_count() == max(counts), jax.devices()
+    for n in counts:
+        print(_ok(_sweep(setup, f"{out}{n}", jax.local_devices()[:n])))
 
 
 def _env(n_devices: int) -> dict:
@@ -78,13 +95,13 @@ def _env(n_devices: int) -> dict:
     return env
 
 
-def _code(*args) -> str:
-    return f"import test_sweep_scale as t; t._worker(*{args!r})"
+def _code(*args, worker="_worker") -> str:
+    return f"import test_sweep_scale as t; t.{worker}(*{args!r})"
 
 
-def _run(n_devices: int, *args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", _code(*args)], env=_env(n_devices), capture_output=True,
-                          text=True, timeout=TIMEOUT)  # fmt: skip
+def _run(n_devices: int, *args, worker="_worker") -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", _code(*args, worker=worker)], env=_env(n_devices),
+                          capture_output=True, text=True, timeout=TIMEOUT)  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -101,9 +118,10 @@ def setup(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def one_device(setup):
+    """The reference: one device, in this process (its program is the one the two one-device
+    processes below load from the session's compilation cache)."""
     out = setup / "dev1"
-    r = _run(1, str(setup / "setup.pkl"), str(out))
-    assert r.returncode == 0 and "ok devices=1 processes=1 chunks=2" in r.stdout, r.stderr[-3000:]
+    assert _ok(_sweep(str(setup / "setup.pkl"), str(out), jax.local_devices()[:1])) == "ok devices=1 processes=1 chunks=2"
     return read_samples(out / "samples.parquet")
 
 
@@ -123,12 +141,13 @@ def test_reference_run_exercises_rejection_and_success(one_device):
     assert len(acc) == N and 0 < (~acc).sum() < N and one_device["success"].any()
 
 
-@pytest.mark.parametrize("n_devices", [2, 4])
-def test_device_counts_give_identical_samples(setup, one_device, n_devices):
-    out = setup / f"dev{n_devices}"
-    r = _run(n_devices, str(setup / "setup.pkl"), str(out))
-    assert r.returncode == 0 and f"ok devices={n_devices} processes=1 chunks=2" in r.stdout, r.stderr[-3000:]
-    _assert_identical(one_device, read_samples(out / "samples.parquet"))
+def test_device_counts_give_identical_samples(setup, one_device):
+    """2 and 4 devices, in one 4-device process (the sweep on its first 2, then on all 4)."""
+    r = _run(4, str(setup / "setup.pkl"), str(setup / "dev"), (2, 4), worker="_worker_devices")
+    assert r.returncode == 0, r.stderr[-3000:]
+    for n in (2, 4):
+        assert f"ok devices={n} processes=1 chunks=2" in r.stdout, r.stdout
+        _assert_identical(one_device, read_samples(setup / f"dev{n}" / "samples.parquet"))
 
 
 def _free_port() -> int:
