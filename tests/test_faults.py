@@ -8,6 +8,7 @@ suite stays fast; the issue's check is ``RIPJAX_FAULT_KILLS=10``: last run, swee
 (14 mid-run) and tune 20 kills (15 mid-run), every resume identical).
 """
 
+import functools
 import json
 import os
 import signal
@@ -25,7 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 KILLS = int(os.environ.get("RIPJAX_FAULT_KILLS", "1"))
 SWEEP = ["sweep", "--controller", "lqg", "--n", "640", "--chunk", "1", "--duration", "1.5", "--no-progress",
          "--no-plot", "--no-trajectories", "--format", "csv"]  # fmt: skip
-TUNE = ["tune", "--pop", "8", "--gens", "8", "--chunk", "1", "--duration", "0.5", "--json"]
+# 4 generations of 8 (a checkpoint after each): the resume check holds at 4 as at 8, for half the compute
+TUNE = ["tune", "--pop", "8", "--gens", "4", "--chunk", "1", "--duration", "0.3", "--json"]
 
 
 def _env():
@@ -75,6 +77,14 @@ def _stable_tune(r: dict) -> dict:
     return {k: r[k] for k in ("best", "best_normalized", "best_fitness", "best_exact", "history", "rollouts")}
 
 
+@functools.cache
+def _import_s(env_items) -> float:
+    """Seconds a child takes to import ``ripjax.cli`` (measured once per session)."""
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import ripjax.cli"], env=dict(env_items), check=True)
+    return time.perf_counter() - t
+
+
 def _kill_and_resume(tmp_path, capsys, argv, resume_argv, reference, read, stable, seed):
     env = _env()
     t = time.perf_counter()
@@ -83,9 +93,7 @@ def _kill_and_resume(tmp_path, capsys, argv, resume_argv, reference, read, stabl
     whole_s = time.perf_counter() - t
     assert p.returncode == 0, err
     assert stable(read(tmp_path / "whole")) == reference  # another process, the same result
-    t = time.perf_counter()
-    subprocess.run([sys.executable, "-c", "import ripjax.cli"], env=env, check=True)
-    import_s = time.perf_counter() - t
+    import_s = _import_s(tuple(sorted(env.items())))
     rng = np.random.default_rng(seed)
     counts = {"interrupted": 0, "finished_first": 0}
     for i, sig in enumerate([signal.SIGINT] * KILLS + [signal.SIGKILL] * KILLS):
