@@ -44,9 +44,15 @@ def files(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def swept(files):
+def lqg():
+    """The swept closed loop: LQG with sensor noise on qube2 (and that plant)."""
     p = ripjax.preset("qube2")
-    cl = build("lqg", p, {"sensor": SENSOR}, preset_name="qube2")
+    return p, build("lqg", p, {"sensor": SENSOR}, preset_name="qube2")
+
+
+@pytest.fixture(scope="module")
+def swept(files, lqg):
+    p, cl = lqg
     out = files / "lib"
     res = run_sweep(cl, p, load_dist(files / "dist.toml"), n=N, chunk=128, block=64, seed=SEED,
                     duration=DURATION, out=out, worst=5)  # fmt: skip
@@ -174,15 +180,20 @@ def load_dist_text(text):
 
 
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
-def test_replay_reproduces_sweep_samples_bitwise(tmp_path, dtype):
+def test_replay_reproduces_sweep_samples_bitwise(tmp_path, dtype, lqg, swept):
     """A sample drawn and simulated again (sensor noise and disturbance included) has
-    exactly the sweep's values and metrics, and its trajectory starts at the sample's x0."""
-    p = ripjax.preset("qube2")
-    cl = build("lqg", p, {"sensor": SENSOR}, preset_name="qube2")
+    exactly the sweep's values and metrics, and its trajectory starts at the sample's x0.
+    float32: the module's sweep (its replay program is the one ``ripjax sweep`` runs for the
+    best/median/worst trajectories below); float64: a small sweep of its own."""
+    p, cl = lqg
     dist = load_dist_text(DIST)
-    kw = dict(seed=5, duration=0.3, dtype=dtype)
-    run_sweep(cl, p, dist, n=64, chunk=64, block=64, out=tmp_path, plot=False, **kw)
-    s = read_samples(tmp_path / "samples.parquet")
+    if dtype == "float32":
+        kw = dict(seed=SEED, duration=DURATION, dtype=dtype)
+        s = swept[1]
+    else:
+        kw = dict(seed=5, duration=0.3, dtype=dtype)
+        run_sweep(cl, p, dist, n=64, chunk=64, block=64, out=tmp_path, plot=False, **kw)
+        s = read_samples(tmp_path / "samples.parquet")
     acc = s["accepted"].astype(bool)
     idx = [int(np.flatnonzero(~acc)[0]), 0, 9, 63]
     reps = replay_samples(cl, p, dist, idx, save_every=1, **kw)
