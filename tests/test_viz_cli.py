@@ -12,6 +12,10 @@ from ripjax.viz import recording as R
 pytest.importorskip("rerun")
 
 
+# the one open-loop run of this file (one compiled program for every simulate below but one)
+SIM = ("--controller", "open-loop", "--input", "sine:2@1", "--x0", "0,0,0.3,0", "--duration", "0.5")
+
+
 def _run(capsys, *argv):
     rc = main([str(a) for a in argv])
     out, err = capsys.readouterr()
@@ -20,8 +24,7 @@ def _run(capsys, *argv):
 
 def _simulate(capsys, tmp_path, name="run", *extra):
     npz = tmp_path / f"{name}.npz"
-    rc, out, err = _run(capsys, "simulate", "--controller", "open-loop", "--input", "sine:2@1", "--x0", "0,0,0.3,0",
-                        "--duration", "0.5", "--out", npz, *extra)  # fmt: skip
+    rc, out, err = _run(capsys, "simulate", *SIM, "--out", npz, *extra)
     assert rc == 0, err
     return npz, out
 
@@ -41,9 +44,8 @@ def test_simulate_rerun_writes_the_recording(capsys, tmp_path):
 
 def test_simulate_rerun_with_json_keeps_stdout_json(capsys, tmp_path):
     rrd = tmp_path / "j.rrd"
-    rc, out, _ = _run(capsys, "simulate", "--controller", "open-loop", "--input", "zero", "--duration", "0.2",
-                      "--json", "--rerun", rrd)  # fmt: skip
-    assert rc == 0 and json.loads(out)["n_steps"] == 200 and rrd.exists()
+    rc, out, _ = _run(capsys, "simulate", *SIM, "--json", "--rerun", rrd)
+    assert rc == 0 and json.loads(out)["n_steps"] == 500 and rrd.exists()
 
 
 def test_simulate_closed_loop_recording_has_mode_and_energy_reference(capsys, tmp_path):
@@ -65,7 +67,7 @@ def test_simulate_rerun_refuses_other_suffixes(capsys, tmp_path):
 def test_simulate_spawn_opens_a_viewer(capsys, tmp_path, monkeypatch):
     calls = []
     monkeypatch.setattr(R, "open_viewer", lambda path: calls.append(path))
-    rc, out, _ = _run(capsys, "simulate", "--input", "zero", "--duration", "0.1", "--spawn")
+    rc, out, _ = _run(capsys, "simulate", *SIM, "--spawn")
     assert rc == 0 and len(calls) == 1 and calls[0].suffix == ".rrd" and calls[0].exists()
 
 
