@@ -16,7 +16,8 @@ from ripjax.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 TUNE = ["tune", "--pop", "8", "--gens", "2", "--duration", "0.5", "--no-cache"]
-SWEEP = ["sweep", "--controller", "lqr", "--n", "8", "--duration", "0.2", "--no-progress", "--no-plot",
+# 2 s: long enough for the stabilizer to settle (test 10); every sweep here runs this one program
+SWEEP = ["sweep", "--controller", "lqr", "--n", "8", "--duration", "2", "--no-progress", "--no-plot",
          "--no-trajectories", "--format", "csv"]  # fmt: skip
 
 
@@ -279,7 +280,7 @@ def test_10_each_loop_kind_reports_the_metrics_that_apply(capsys):
 
 
 def test_10_a_stabilizer_sweep_prints_no_swingup_time(capsys):
-    rc, text, err = _run(capsys, *SWEEP, "--duration", "2")
+    rc, text, err = _run(capsys, *SWEEP)
     assert rc == 0, err
     assert "quantiles over successful rollouts" in text and "settling_time" in text
     assert "swingup_time" not in text
