@@ -229,9 +229,11 @@ class DeviceMap:
     fitness and gradient). A batch of ``b`` samples is padded (repeating the last) to
     ``n_dev * per_device`` (:func:`plan`); device ``d`` takes samples ``d per_device +
     [0, per_device)`` in ``lax.map`` blocks. Every device runs **the same single-device
-    program**, compiled for each device (an XLA CPU executable runs only on the device it
-    was compiled for; the compilations run concurrently) and called from one host thread per
-    device. It is deliberately not an SPMD program (``shard_map``, ``jit`` with a
+    program**: compiled once, for the first device, and loaded for each other device from
+    its serialized executable (an XLA CPU executable runs only on the device it was compiled
+    for; :func:`_retarget`: milliseconds instead of a compilation per device; where that is
+    not possible, it is compiled for each device, concurrently), and called from one host
+    thread per device. It is deliberately not an SPMD program (``shard_map``, ``jit`` with a
     ``NamedSharding``, ``pmap``): XLA compiles a multi-device module through another
     pipeline than a one-device module, and the two round differently (measured: 1-ulp
     differences in float64 integrals and, through the encoders' quantization, up to 0.2 %
@@ -262,14 +264,18 @@ class DeviceMap:
         if todo:  # the same program for each device that has none yet: compiled once, then retargeted
             prog = _program(fn, self.n_blk)
 
-            def compile_for(d, a, s):
-                return (jax.jit(prog, in_shardings=SingleDeviceSharding(d), out_shardings=SingleDeviceSharding(d))
-                        .lower(a, s).compile(compiler_options=opts))  # fmt: skip
+            def lower(d, a, s):
+                return jax.jit(prog, in_shardings=SingleDeviceSharding(d), out_shardings=SingleDeviceSharding(d)).lower(a, s)
+
+            def compile_all(todo):  # lowered here, compiled concurrently in the device threads (XLA compiles without the GIL)
+                low = [lower(*t) for t in todo]
+                for (d, _, _), c in zip(todo, _pool(len(low)).map(lambda lo: lo.compile(compiler_options=opts), low)):
+                    _COMPILED[(ck, d)] = c
 
             src = next((_COMPILED[(ck, d)] for d in devs if (ck, d) in _COMPILED), None)
             if src is None:
-                src = _COMPILED[(ck, todo[0][0])] = compile_for(*todo[0])
-                todo = todo[1:]
+                compile_all(todo[:1])
+                src, todo = _COMPILED[(ck, todo[0][0])], todo[1:]
             left = []
             for d, a, s in todo:
                 c = _retarget(src, d)
@@ -277,9 +283,8 @@ class DeviceMap:
                     left.append((d, a, s))
                 else:
                     _COMPILED[(ck, d)] = c
-            # where retargeting is not possible: compiled for each device, concurrently (XLA compiles without the GIL)
-            for (d, _, _), c in zip(left, _pool(max(1, len(left))).map(lambda t: compile_for(*t), left)):
-                _COMPILED[(ck, d)] = c
+            if left:  # where retargeting is not possible: compiled for each device
+                compile_all(left)
             while len(_COMPILED) > 64:
                 _COMPILED.pop(next(iter(_COMPILED)))
         self.compiled = [_COMPILED[(ck, d)] for d in self.devs]
@@ -366,8 +371,8 @@ def sharded_rollout_batch(
     batches run as a sequence of equal blocks (:class:`DeviceMap`), so that the step's
     arrays stay in the core's cache.
 
-    One compilation per device and (config, controller, disturbance, which leaves are
-    batched, per-device batch size, devices, vector width), cached in the process.
+    One compilation (loaded for every other device) per (config, controller, disturbance,
+    which leaves are batched, per-device batch size, vector width), cached in the process.
     """
     m, batched = _rollout_map(params, controller, gains, x0, cfg, key, sensor, disturbance, gains_base, devices,
                               vector_width, chunk_size)  # fmt: skip
