@@ -70,15 +70,14 @@ def rotpen():
     return ripjax.preset("rotpen")
 
 
-# ---- fb (runs, sweeps, CLI): one cache folder for this process and every child -------------
-# A ``ripjax <command>`` child turns on ripjax.compile_cache, whose folder is a versioned
-# subfolder of RIPJAX_CACHE_DIR (``jax-<versions>_cpu``); JAX fixes its cache folder at the
-# first compilation. Point this session (and ``python -c`` children) at that subfolder now,
-# so that what one process compiled, the others load (before: two folders, no sharing
-# between tests' in-process runs and their command-line children).
-from ripjax import compile_cache as _compile_cache  # noqa: E402
+# ---- fb (runs, sweeps, CLI) ---------------------------------------------------------------
 
-_SHARED_CACHE = str(_compile_cache.cache_dir())  # inside _CACHE (RIPJAX_CACHE_DIR): removed with it
-os.makedirs(_SHARED_CACHE, exist_ok=True)
-os.environ["JAX_COMPILATION_CACHE_DIR"] = _SHARED_CACHE
-jax.config.update("jax_compilation_cache_dir", _SHARED_CACHE)
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_device_programs_after_each_module():
+    """The device runner keeps its executables (ripjax.parallel, up to 64) past
+    ``jax.clear_caches()``: freed after each module too (reloaded from the cache above)."""
+    yield
+    from ripjax import parallel
+
+    parallel._COMPILED.clear()

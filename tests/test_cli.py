@@ -124,3 +124,20 @@ def test_config_errors_name_the_file_and_key(capsys, tmp_path):
     f.write_text("[energy]\nmu = 1.0\n")
     rc, _, err = _run(capsys, "simulate", "--controller", "lqr", "--config", str(f))
     assert rc == 2 and "unknown table [energy]" in err
+
+
+def test_an_error_after_ctrl_c_is_the_interrupt(capsys, monkeypatch):
+    """A SIGINT can make the XLA run in flight fail (a JaxRuntimeError, seen in tests/test_faults.py)
+    before Python raises KeyboardInterrupt: with a Ctrl-C noted, the error gives the interrupt's
+    one line and 130; without one, it propagates as before."""
+    from ripjax.cli import _common
+
+    def boom(_):
+        raise RuntimeError("NOT_FOUND: Function wrapped_iota not found")
+
+    monkeypatch.setattr(_common, "_INTERRUPTED", [True])
+    assert _common.run_reporting_errors(boom, None) == 130
+    assert capsys.readouterr().err.strip() == "ripjax: interrupted"
+    monkeypatch.setattr(_common, "_INTERRUPTED", [False])
+    with pytest.raises(RuntimeError, match="wrapped_iota"):
+        _common.run_reporting_errors(boom, None)

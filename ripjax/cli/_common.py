@@ -41,7 +41,11 @@ def run_reporting_errors(func, args) -> int:
     that cannot be written, a file-system error) is printed as ``ripjax: error: ...`` on
     stderr and gives exit status 2; Ctrl-C gives one line and exit status 130."""
     try:
-        return func(args)
+        try:
+            return func(args)
+        except Exception:
+            raise_if_interrupted()
+            raise
     except KeyboardInterrupt:
         print("\nripjax: interrupted", file=sys.stderr)
         return 130
@@ -462,6 +466,15 @@ def install_interrupt_handling() -> None:
         previous(u)
 
     sys.unraisablehook = hook
+
+
+def raise_if_interrupted() -> None:
+    """In an ``except Exception`` clause: an error that a Ctrl-C caused (seen in the fault
+    test: a SIGINT that lands while XLA runs a program can make that run fail with a
+    ``JaxRuntimeError`` before Python raises ``KeyboardInterrupt``) is the interrupt, so
+    raise ``KeyboardInterrupt`` instead (one line and exit 130, not a traceback)."""
+    if _INTERRUPTED[0]:
+        raise KeyboardInterrupt from None
 
 
 def check_interrupt() -> None:

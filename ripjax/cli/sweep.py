@@ -30,7 +30,7 @@ import warnings
 from pathlib import Path
 
 from ..io import atomic_write_text
-from ._common import (CliError, add_plant_args, check_interrupt, add_recording_args, closed_loop, int_at_least, plant, positive_float,
+from ._common import (CliError, add_plant_args, check_interrupt, raise_if_interrupted, add_recording_args, closed_loop, int_at_least, plant, positive_float,
                       preset_name, recording_path, sweep_sample)  # fmt: skip
 
 # ``ripjax.distributions.DIST_PRESETS``, spelled out so that building the parser (``ripjax
@@ -202,7 +202,11 @@ def run(args) -> int:
         if not resume:
             atomic_write_text(Path(args.out) / RUN_FILE, json.dumps({o: getattr(args, o) for o in _RUN_OPTIONS}))
     try:
-        return _run(args, model, cl, dist, rec_path, run_sweep)
+        try:
+            return _run(args, model, cl, dist, rec_path, run_sweep)
+        except Exception:
+            raise_if_interrupted()  # an error a Ctrl-C caused is the Ctrl-C (the finished chunks are kept)
+            raise
     except KeyboardInterrupt:  # before the first chunk (compiling) or after the last (trajectories)
         hint = f"continue with: ripjax sweep --resume {args.out}" if args.out else "nothing was written (no --out)"
         print(f"\nripjax: interrupted; {hint}", file=sys.stderr)
