@@ -10,7 +10,8 @@ its memory. So:
   ``RIPJAX_CACHE_DIR`` (``ripjax tune``'s own cache), so a program compiled once is
   loaded, not compiled again, by every other process and after every cache clearing;
 - ``jax.clear_caches()`` after every test module: the executables of a module are freed
-  (another module that needs one loads it from the cache above), and the C heap's free
+  (another module that needs one loads it from the cache above), the device runner's
+  (``ripjax.parallel``) with them, and the C heap's free
   pages are handed back to the system (``malloc_trim``), so that the memory of one module's
   compilations does not stay with the process for the rest of the session.
 """
@@ -50,6 +51,9 @@ except (OSError, AttributeError):  # not glibc
 @pytest.fixture(autouse=True, scope="module")
 def _free_executables_after_each_module():
     yield
+    from ripjax import parallel
+
+    parallel._COMPILED.clear()  # the device runner's executables outlive jax.clear_caches()
     jax.clear_caches()
     gc.collect()
     if _malloc_trim is not None:
@@ -83,19 +87,3 @@ def rng():
 @pytest.fixture
 def rotpen():
     return ripjax.preset("rotpen")
-
-
-# ---- group fa (tuning) -------------------------------------------------------------------
-# The device runner keeps its compiled programs for the process (ripjax.parallel._COMPILED,
-# up to 64), which jax.clear_caches() does not free: free them after each tuning module too.
-_FA_MODULES = {"test_compare_tuners", "test_tuning_grad", "test_tuning_runner", "test_tuning_ga", "test_tuning_cli",
-               "test_tune_lqr_robust", "test_tuning_fitness", "test_tuning_grad_ok", "test_tuning_space"}  # fmt: skip
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _fa_free_device_programs(request):
-    yield
-    if request.module.__name__.rsplit(".", 1)[-1] in _FA_MODULES:
-        from ripjax import parallel
-
-        parallel._COMPILED.clear()
