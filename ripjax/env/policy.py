@@ -43,7 +43,7 @@ from ..sensors import Sensor
 from .core import EnvConfig, obs_size
 
 __all__ = ["init_mlp", "mlp_apply", "obs_scale", "policy_controller", "policy_closed_loop", "sweep_policy", "count_params",
-           "save_policy", "load_policy", "read_policy", "policy_from_config", "policy_env_config"]
+           "save_policy", "load_policy", "read_policy", "policy_from_config", "policy_env_config", "policy_program"]
 
 
 def obs_scale(kind: str) -> np.ndarray:
@@ -185,6 +185,68 @@ def policy_controller(config: EnvConfig, engage_angle: float = math.pi / 6) -> C
 _ENV_OF: dict = {}  # policy controller -> the EnvConfig it was built for (policy_controller is cached)
 
 
+def policy_program(prog, loop: ClosedLoop) -> str:
+    r"""The export program (:mod:`ripjax.export.program`) of :func:`policy_controller`: the filtered velocity
+    estimate ``w_k = a w_{k-1} + (1 - a) (y_k - y_{k-1}) / T_s`` (``w_0 = 0``), the features
+    (``angles``: theta, alpha, w; ``sincos``: cos, sin of each angle, w), optionally one sample
+    late, scaled, then ``u = v_scale tanh(W_L^T h_L + b_L)`` with ``h_{l+1} = tanh(W_l^T h_l + b_l)``.
+    Weights ``W_l`` are stored row-major, shape (inputs, outputs)."""
+    from ..export.program import ExportError
+
+    config = policy_env_config(loop.controller)
+    if config is None:
+        raise ExportError(f"closed loop {loop.name!r}: its controller is not a policy of ripjax.env.policy")
+    if config.obs == "state":
+        raise ExportError("a policy trained on the true state (EnvConfig.obs = 'state') cannot run on a rig, which "
+                          "measures only the angles; train it with obs 'sincos' or 'angles'")  # fmt: skip
+    T = config.ctrl_dt
+    prog.const("MLP_A", float(np.exp(-2.0 * np.pi * config.vel_cutoff_hz * T)) if config.vel_cutoff_hz > 0 else 0.0)
+    prog.const("MLP_TS", T)
+    for n in ("y0", "y1", "w0", "w1"):
+        prog.state[n] = 0.0
+    prog.state["first"] = 1.0
+    for i, y in enumerate(("theta", "alpha")):
+        prog.let(f"pol_w{i}", f"sel(S.first, 0.0, MLP_A * S.w{i} + (1.0 - MLP_A) * ({y} - S.y{i}) / MLP_TS)")
+    if config.obs == "angles":
+        feats = ["theta", "alpha", "pol_w0", "pol_w1"]
+    else:
+        feats = ["cos(theta)", "sin(theta)", "cos(alpha)", "sin(alpha)", "pol_w0", "pol_w1"]
+    feats = [prog.let(f"pol_f{k}", f) for k, f in enumerate(feats)]
+    if config.delay:  # the policy sees the previous sample's features (the first sample's at the start)
+        for k in range(len(feats)):
+            prog.state[f"o{k}"] = 0.0
+        seen = [prog.let(f"pol_o{k}", f"sel(S.first, pol_f{k}, S.o{k})") for k in range(len(feats))]
+    else:
+        seen = feats
+    scale = obs_scale(config.obs)
+    h = [prog.let(f"pol_h0_{k}", f"{v} * {float(scale[k])!r}") for k, v in enumerate(seen)]
+    layers = loop.gains["layers"]
+    for li, (W, b) in enumerate(layers):
+        W, b = np.asarray(W, np.float64), np.asarray(b, np.float64)
+        n_in, n_out = W.shape
+        prog.const(f"MLP_W{li}", W)
+        prog.const(f"MLP_B{li}", b)
+        last = li == len(layers) - 1
+        out = []
+        for j in range(n_out):
+            z = " + ".join(f"MLP_W{li}[{i * n_out + j}] * {h[i]}" for i in range(n_in))
+            z = f"({z}) + MLP_B{li}[{j}]"
+            out.append(prog.let(f"pol_h{li + 1}_{j}", z if last else f"tanh({z})"))
+        h = out
+    prog.const("MLP_V_SCALE", float(np.asarray(loop.gains["v_scale"])))
+    prog.let("S.y0", "theta")
+    prog.let("S.y1", "alpha")
+    prog.let("S.w0", "pol_w0")
+    prog.let("S.w1", "pol_w1")
+    for k in range(len(feats)) if config.delay else ():
+        prog.let(f"S.o{k}", f"pol_f{k}")
+    prog.let("S.first", "0.0")
+    prog.notes.append(f"Learned MLP policy ({config.obs} observation, {len(layers) - 1} tanh hidden layers of "
+                      f"{', '.join(str(np.shape(W)[1]) for W, _ in layers[:-1])}); velocities: its own filtered "
+                      f"differences, cutoff {config.vel_cutoff_hz!r} Hz{'; features one sample late' if config.delay else ''}.")  # fmt: skip
+    return prog.let("pol_u", f"MLP_V_SCALE * tanh({h[0]})")
+
+
 def policy_env_config(controller: Controller) -> EnvConfig | None:
     """The :class:`~ripjax.env.core.EnvConfig` that :func:`policy_controller` built
     ``controller`` for (its observation pipeline: features, velocity filter, delay, sample
@@ -225,3 +287,12 @@ def sweep_policy(params, config: EnvConfig, model, dist, *, n: int, seed: int = 
     if res is not None:
         res["setup"]["controller"] = loop.name
     return res
+
+
+def _register_export():
+    from ..export.program import PROGRAM_BUILDERS
+
+    PROGRAM_BUILDERS["policy"] = policy_program
+
+
+_register_export()
