@@ -4,6 +4,10 @@ keeps the suite fast and small.
 Compilation, not computation, is most of the suite's time, and live executables most of
 its memory. So:
 
+- two pytest-xdist workers (``addopts`` in pyproject.toml: ``-n 2 --dist loadfile``), each
+  running whole test files: XLA compiles on one thread, so two processes use the two cores
+  (measured on the idle 2-core machine: 15:13 serial, 8:35 with two workers). Each worker
+  imports this file and so has its own cache folder below;
 - one JAX persistent compilation cache for the whole session, in a fresh temporary folder
   (a run starts cold: nothing from an earlier run or from ``~/.cache`` is reused). The
   command-line tests' subprocesses get it through ``JAX_COMPILATION_CACHE_DIR`` and
