@@ -40,6 +40,7 @@ from __future__ import annotations
 import os
 import re
 import sys
+import threading
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
@@ -117,6 +118,25 @@ def set_host_device_count(n: int | None = None) -> int | None:
 
 BLOCK = 4096  # most samples a device simulates at once (a block's working set stays in the core's L2)
 _COMPILED: dict = {}
+_FRESH: dict = {}  # the keys of _COMPILED whose executable was compiled here, not loaded from the persistent cache
+_HITS = threading.local()  # persistent-cache hits recorded by this thread
+
+
+def _count_cache_hit(event, **kwargs):
+    if event == "/jax/compilation_cache/cache_hits":
+        _HITS.n = getattr(_HITS, "n", 0) + 1
+
+
+jax.monitoring.register_event_listener(_count_cache_hit)
+
+
+def _compile(lowered, opts):
+    """``(executable, fresh)``: ``lowered`` compiled, and whether XLA compiled it (``False``:
+    loaded from JAX's persistent compilation cache). JAX records a cache hit in the thread
+    that compiles."""
+    before = getattr(_HITS, "n", 0)
+    c = lowered.compile(compiler_options=opts)
+    return c, getattr(_HITS, "n", 0) == before
 _POOL: list = []
 
 
@@ -231,8 +251,10 @@ class DeviceMap:
     [0, per_device)`` in ``lax.map`` blocks. Every device runs **the same single-device
     program**: compiled once, for the first device, and loaded for each other device from
     its serialized executable (an XLA CPU executable runs only on the device it was compiled
-    for; :func:`_retarget`: milliseconds instead of a compilation per device; where that is
-    not possible, it is compiled for each device, concurrently), and called from one host
+    for; :func:`_retarget`: milliseconds instead of a compilation per device; only from an
+    executable compiled in this process, since one loaded from the persistent compilation
+    cache serializes without its kernels; otherwise each device compiles, or loads its own
+    from that cache, concurrently), and called from one host
     thread per device. It is deliberately not an SPMD program (``shard_map``, ``jit`` with a
     ``NamedSharding``, ``pmap``): XLA compiles a multi-device module through another
     pipeline than a one-device module, and the two round differently (measured: 1-ulp
@@ -269,16 +291,21 @@ class DeviceMap:
 
             def compile_all(todo):  # lowered here, compiled concurrently in the device threads (XLA compiles without the GIL)
                 low = [lower(*t) for t in todo]
-                for (d, _, _), c in zip(todo, _pool(len(low)).map(lambda lo: lo.compile(compiler_options=opts), low)):
+                for (d, _, _), (c, fresh) in zip(todo, _pool(len(low)).map(lambda lo: _compile(lo, opts), low)):
                     _COMPILED[(ck, d)] = c
+                    _FRESH[(ck, d)] = fresh
 
-            src = next((_COMPILED[(ck, d)] for d in devs if (ck, d) in _COMPILED), None)
+            src = next(((ck, d) for d in devs if (ck, d) in _COMPILED and _FRESH.get((ck, d))), None)
             if src is None:
                 compile_all(todo[:1])
-                src, todo = _COMPILED[(ck, todo[0][0])], todo[1:]
+                src, todo = (ck, todo[0][0]), todo[1:]
             left = []
             for d, a, s in todo:
-                c = _retarget(src, d)
+                # only an executable compiled in this process: one loaded from the persistent
+                # compilation cache serializes without its kernels (measured: it loads, then
+                # fails at its first call with "NOT_FOUND: Function ... not found"); a device
+                # whose program is in that cache loads it from there instead (milliseconds)
+                c = _retarget(_COMPILED[src], d) if _FRESH.get(src) else None
                 if c is None:
                     left.append((d, a, s))
                 else:
@@ -286,7 +313,9 @@ class DeviceMap:
             if left:  # where retargeting is not possible: compiled for each device
                 compile_all(left)
             while len(_COMPILED) > 64:
-                _COMPILED.pop(next(iter(_COMPILED)))
+                k = next(iter(_COMPILED))
+                _COMPILED.pop(k)
+                _FRESH.pop(k, None)
         self.compiled = [_COMPILED[(ck, d)] for d in self.devs]
 
     def _split(self, batched):
