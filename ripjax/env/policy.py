@@ -191,7 +191,7 @@ def policy_program(prog, loop: ClosedLoop) -> str:
     (``angles``: theta, alpha, w; ``sincos``: cos, sin of each angle, w), optionally one sample
     late, scaled, then ``u = v_scale tanh(W_L^T h_L + b_L)`` with ``h_{l+1} = tanh(W_l^T h_l + b_l)``.
     Weights ``W_l`` are stored row-major, shape (inputs, outputs)."""
-    from ..export.program import ExportError
+    from ..export.program import ExportError, velocity_estimate
 
     config = policy_env_config(loop.controller)
     if config is None:
@@ -200,19 +200,15 @@ def policy_program(prog, loop: ClosedLoop) -> str:
         raise ExportError("a policy trained on the true state (EnvConfig.obs = 'state') cannot run on a rig, which "
                           "measures only the angles; train it with obs 'sincos' or 'angles'")  # fmt: skip
     T = config.ctrl_dt
-    prog.const("MLP_A", float(np.exp(-2.0 * np.pi * config.vel_cutoff_hz * T)) if config.vel_cutoff_hz > 0 else 0.0)
-    prog.const("MLP_TS", T)
-    for n in ("y0", "y1", "w0", "w1"):
-        prog.state[n] = 0.0
-    prog.state["first"] = 1.0
-    for i, y in enumerate(("theta", "alpha")):
-        prog.let(f"pol_w{i}", f"sel(S.first, 0.0, MLP_A * S.w{i} + (1.0 - MLP_A) * ({y} - S.y{i}) / MLP_TS)")
+    a = float(np.exp(-2.0 * np.pi * config.vel_cutoff_hz * T)) if config.vel_cutoff_hz > 0 else 0.0
+    _, w0, _, w1 = velocity_estimate(prog, a, T)
     if config.obs == "angles":
-        feats = ["theta", "alpha", "pol_w0", "pol_w1"]
+        feats = ["theta", "alpha", w0, w1]
     else:
-        feats = ["cos(theta)", "sin(theta)", "cos(alpha)", "sin(alpha)", "pol_w0", "pol_w1"]
+        feats = ["cos(theta)", "sin(theta)", "cos(alpha)", "sin(alpha)", w0, w1]
     feats = [prog.let(f"pol_f{k}", f) for k, f in enumerate(feats)]
     if config.delay:  # the policy sees the previous sample's features (the first sample's at the start)
+        prog.state["first"] = 1.0
         for k in range(len(feats)):
             prog.state[f"o{k}"] = 0.0
         seen = [prog.let(f"pol_o{k}", f"sel(S.first, pol_f{k}, S.o{k})") for k in range(len(feats))]
@@ -234,13 +230,10 @@ def policy_program(prog, loop: ClosedLoop) -> str:
             out.append(prog.let(f"pol_h{li + 1}_{j}", z if last else f"tanh({z})"))
         h = out
     prog.const("MLP_V_SCALE", float(np.asarray(loop.gains["v_scale"])))
-    prog.let("S.y0", "theta")
-    prog.let("S.y1", "alpha")
-    prog.let("S.w0", "pol_w0")
-    prog.let("S.w1", "pol_w1")
-    for k in range(len(feats)) if config.delay else ():
-        prog.let(f"S.o{k}", f"pol_f{k}")
-    prog.let("S.first", "0.0")
+    if config.delay:
+        for k in range(len(feats)):
+            prog.let(f"S.o{k}", f"pol_f{k}")
+        prog.let("S.first", "0.0")
     prog.notes.append(f"Learned MLP policy ({config.obs} observation, {len(layers) - 1} tanh hidden layers of "
                       f"{', '.join(str(np.shape(W)[1]) for W, _ in layers[:-1])}); velocities: its own filtered "
                       f"differences, cutoff {config.vel_cutoff_hz!r} Hz{'; features one sample late' if config.delay else ''}.")  # fmt: skip

@@ -24,7 +24,7 @@ from ..closed_loop import LOOP_BUILDERS, ClosedLoop, parse_name
 from ..dynamics import motor_gains, pivot_inertia, upright_energy
 from ..params import PlantParams
 
-__all__ = ["Program", "ExportError", "build_program", "PROGRAM_BUILDERS"]
+__all__ = ["Program", "ExportError", "build_program", "PROGRAM_BUILDERS", "velocity_estimate"]
 
 
 class ExportError(ValueError):
@@ -55,10 +55,12 @@ def _dot(cname, row, ncols, vec):
     return "(" + " + ".join(f"{cname}[{row * ncols + j}] * {v}" for j, v in enumerate(vec)) + ")"
 
 
-def _velocity(prog: Program, gains) -> list[str]:
-    """Filtered differences of the angles (:func:`ripjax.export.rig.with_velocity_estimate`)."""
-    prog.const("VEL_A", gains["vel_a"])
-    prog.const("VEL_TS", gains["ts"])
+def velocity_estimate(prog: Program, a: float, ts: float) -> list[str]:
+    """Filtered differences of the angles, ``v_k = a v_{k-1} + (1 - a) (y_k - y_{k-1}) / ts``,
+    ``v_0 = 0`` (:func:`ripjax.export.rig.with_velocity_estimate`, and the policies' own
+    filter): the locals ``[theta, vel0, alpha, vel1]``."""
+    prog.const("VEL_A", a)
+    prog.const("VEL_TS", ts)
     for n in ("y0_prev", "y1_prev", "v0", "v1", "v_started"):
         prog.state[n] = 0.0
     for i, y in enumerate(("theta", "alpha")):
@@ -269,7 +271,7 @@ def build_program(loop: ClosedLoop, v_max: float, rig_gains=None) -> Program:
         return prog
     sw, st = parse_name(loop.name)
     gains = loop.gains if rig_gains is None else rig_gains["ctrl"]
-    x = _velocity(prog, rig_gains) if rig_gains is not None else None
+    x = velocity_estimate(prog, rig_gains["vel_a"], rig_gains["ts"]) if rig_gains is not None else None
     if sw is None:
         u = _stab(prog, st, gains, x, "ST_")
     elif st is None:
