@@ -119,7 +119,8 @@ def set_host_device_count(n: int | None = None) -> int | None:
 BLOCK = 4096  # most samples a device simulates at once (a block's working set stays in the core's L2)
 _COMPILED: dict = {}
 _FRESH: dict = {}  # the keys of _COMPILED whose executable was compiled here, not loaded from the persistent cache
-_HITS = threading.local()  # persistent-cache hits recorded by this thread
+_KEYS: dict = {}  # the persistent-cache key each executable of _COMPILED was looked up under
+_HITS = threading.local()  # per thread: persistent-cache hits (n), the last cache key asked for (key), an alias
 
 
 def _count_cache_hit(event, **kwargs):
@@ -130,13 +131,57 @@ def _count_cache_hit(event, **kwargs):
 jax.monitoring.register_event_listener(_count_cache_hit)
 
 
-def _compile(lowered, opts):
-    """``(executable, fresh)``: ``lowered`` compiled, and whether XLA compiled it (``False``:
-    loaded from JAX's persistent compilation cache). JAX records a cache hit in the thread
-    that compiles."""
+def _install_cache_alias():
+    """Let a device's compilation read another device's entry of JAX's persistent cache.
+
+    The persistent cache keys an executable by its device assignment, so the same program
+    for device 1 misses where device 0's entry is there, and compiles again (seconds).
+    JAX's cache read (``jax._src.compiler._cache_read``) is wrapped: it records, per
+    thread, the key it was asked for (:func:`_compile` returns it), and where the thread
+    has an alias (another device's key, set by :func:`_compile`) and its own key misses, it
+    deserializes the alias's entry with its own compile options, that is for its own device:
+    what :func:`_retarget` does from an executable in memory, here from the bytes the
+    cache holds (the kernels included). Internals of JAX: where they are not there, nothing
+    is wrapped and each device compiles (or loads its own entry) as before.
+    """
+    try:
+        from jax._src import compiler
+    except ImportError:
+        return
+    read = getattr(compiler, "_cache_read", None)
+    if read is None or getattr(read, "_ripjax_alias", False):
+        return
+
+    def _cache_read(module_name, cache_key, *args, **kwargs):
+        _HITS.key = cache_key
+        out = read(module_name, cache_key, *args, **kwargs)
+        alias = getattr(_HITS, "alias", None)
+        if out[0] is None and alias is not None and alias != cache_key:
+            out = read(module_name, alias, *args, **kwargs)
+        return out
+
+    _cache_read._ripjax_alias = True
+    compiler._cache_read = _cache_read
+
+
+_install_cache_alias()
+
+
+def _compile(lowered, opts, alias=None):
+    """``(executable, fresh, key)``: ``lowered`` compiled; whether XLA compiled it
+    (``False``: loaded from JAX's persistent compilation cache; JAX records a cache hit in
+    the thread that compiles); and the persistent-cache key it was looked up under
+    (``None`` where the cache is off). ``alias``: the key of the same program for another
+    device, read where this one's is missing (:func:`_install_cache_alias`)."""
     before = getattr(_HITS, "n", 0)
-    c = lowered.compile(compiler_options=opts)
-    return c, getattr(_HITS, "n", 0) == before
+    _HITS.key, _HITS.alias = None, alias
+    try:
+        c = lowered.compile(compiler_options=opts)
+    finally:
+        _HITS.alias = None
+    return c, getattr(_HITS, "n", 0) == before, _HITS.key
+
+
 _POOL: list = []
 
 
@@ -289,13 +334,16 @@ class DeviceMap:
             def lower(d, a, s):
                 return jax.jit(prog, in_shardings=SingleDeviceSharding(d), out_shardings=SingleDeviceSharding(d)).lower(a, s)
 
-            def compile_all(todo):  # lowered here, compiled concurrently in the device threads (XLA compiles without the GIL)
+            def compile_all(todo, alias=None):  # lowered here, compiled concurrently in the device threads (XLA compiles without the GIL)
                 low = [lower(*t) for t in todo]
-                for (d, _, _), (c, fresh) in zip(todo, _pool(len(low)).map(lambda lo: _compile(lo, opts), low)):
+                for (d, _, _), (c, fresh, key) in zip(todo, _pool(len(low)).map(lambda lo: _compile(lo, opts, alias), low)):
                     _COMPILED[(ck, d)] = c
                     _FRESH[(ck, d)] = fresh
+                    _KEYS[(ck, d)] = key
 
             src = next(((ck, d) for d in devs if (ck, d) in _COMPILED and _FRESH.get((ck, d))), None)
+            if src is None:
+                src = next(((ck, d) for d in devs if (ck, d) in _COMPILED), None)
             if src is None:
                 compile_all(todo[:1])
                 src, todo = (ck, todo[0][0]), todo[1:]
@@ -304,18 +352,20 @@ class DeviceMap:
                 # only an executable compiled in this process: one loaded from the persistent
                 # compilation cache serializes without its kernels (measured: it loads, then
                 # fails at its first call with "NOT_FOUND: Function ... not found"); a device
-                # whose program is in that cache loads it from there instead (milliseconds)
+                # whose program came from that cache loads the same entry for itself
+                # (the alias below: milliseconds)
                 c = _retarget(_COMPILED[src], d) if _FRESH.get(src) else None
                 if c is None:
                     left.append((d, a, s))
                 else:
                     _COMPILED[(ck, d)] = c
-            if left:  # where retargeting is not possible: compiled for each device
-                compile_all(left)
+            if left:  # from the first device's entry of the persistent cache, else compiled for each device
+                compile_all(left, alias=_KEYS.get(src))
             while len(_COMPILED) > 64:
                 k = next(iter(_COMPILED))
                 _COMPILED.pop(k)
                 _FRESH.pop(k, None)
+                _KEYS.pop(k, None)
         self.compiled = [_COMPILED[(ck, d)] for d in self.devs]
 
     def _split(self, batched):

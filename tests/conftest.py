@@ -57,7 +57,8 @@ def _free_executables_after_each_module():
     yield
     from ripjax import parallel
 
-    parallel._COMPILED.clear()  # the device runner's executables outlive jax.clear_caches()
+    for d in (parallel._COMPILED, parallel._FRESH, parallel._KEYS):  # the device runner's executables outlive jax.clear_caches()
+        d.clear()
     jax.clear_caches()
     gc.collect()
     if _malloc_trim is not None:

@@ -208,3 +208,56 @@ def test_a_program_loaded_from_the_persistent_cache_runs_on_every_device(tmp_pat
         s = json.loads((out / "summary.json").read_text())
         summaries.append({k: v for k, v in s.items() if k not in ("timing", "setup")})
     assert summaries[0] == summaries[1]
+
+
+_CACHE_SCRIPT = r"""
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+jax.config.update("jax_compilation_cache_dir", sys.argv[1])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+from ripjax.parallel import DeviceMap
+events = {"hits": 0, "compiles": 0}
+def on_event(event, **kw):
+    if event == "/jax/compilation_cache/cache_hits":
+        events["hits"] += 1
+def on_duration(event, duration, **kw):
+    if event == "/jax/core/compile/backend_compile_duration":
+        events["compiles"] += 1
+jax.monitoring.register_event_listener(on_event)
+jax.monitoring.register_event_duration_secs_listener(on_duration)
+def fn(x, w):  # a program worth caching: a short scan
+    return jax.lax.scan(lambda c, _: (jnp.sin(c) * w + c, None), x, None, length=50)[0]
+x = np.linspace(0.0, 1.0, 64)
+w = jax.device_put(np.float64(0.5))
+jax.block_until_ready(w)
+events.update(hits=0, compiles=0)  # from here: the device runner's program only
+m = DeviceMap(fn, x, w)
+out = m.start(x).result()
+events["compiles"] -= events["hits"]  # JAX times a load from the cache as a compilation too
+print(json.dumps({**events, "devices": [str(c._executable.xla_executable.local_devices()[0]) for c in m.compiled],
+                  "out": out.tolist()}))
+"""
+
+
+def test_a_second_process_loads_every_devices_program_from_the_persistent_cache(tmp_path):
+    """Two processes with 2 devices on one fresh persistent cache. The first compiles the
+    program once (the second device's is retargeted in memory); the second process loads
+    the first device's program from the cache and the second device's **from the same
+    entry** (the cache keys an entry by its device assignment, so before, the second device
+    missed and compiled again). The results are bitwise the same."""
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f)
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu",
+           "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count=2".strip()}  # fmt: skip
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    runs = []
+    for _ in range(2):
+        r = subprocess.run([sys.executable, "-c", _CACHE_SCRIPT, str(tmp_path / "cache")], env=env,
+                           capture_output=True, text=True, timeout=300)  # fmt: skip
+        assert r.returncode == 0, r.stderr[-2000:]
+        runs.append(json.loads(r.stdout.strip().splitlines()[-1]))
+    first, second = runs
+    assert first["devices"] == second["devices"] == ["cpu:0", "cpu:1"]
+    assert first["hits"] == 0 and first["compiles"] >= 1
+    assert second["compiles"] == 0, second
+    assert second["hits"] == 2, second
+    assert first["out"] == second["out"]
