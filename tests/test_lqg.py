@@ -34,6 +34,8 @@ def test_lqr_gain_equals_python_control_on_the_paper_model(any_preset, discrete)
     if discrete:
         sysd = control.c2d(control.ss(lin.A, lin.B, np.eye(4), 0), 2e-3)
         k_ref, _, _ = control.dlqr(sysd.A, sysd.B, THESIS_Q, THESIS_R)
+        np.testing.assert_allclose(d.Ad, sysd.A, rtol=1e-12, atol=1e-14)  # the ZOH model
+        np.testing.assert_allclose(d.Bd, sysd.B, rtol=1e-12, atol=1e-14)
     else:
         k_ref, _, _ = control.lqr(lin.A, lin.B, THESIS_Q, THESIS_R)
     np.testing.assert_allclose(d.K, np.ravel(k_ref), rtol=1e-9, atol=1e-9)

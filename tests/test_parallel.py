@@ -187,29 +187,6 @@ def test_sharded_refuses_what_rollout_batch_refuses(qube2):
         sharded_rollout_batch(qube2._replace(m_p=np.full(3, qube2.m_p)), ctrl, gains, np.zeros((2, 4)), cfg)
 
 
-def test_a_program_loaded_from_the_persistent_cache_runs_on_every_device(tmp_path):
-    """A 2-device ``ripjax sweep`` run twice on one fresh compilation cache: the second run
-    loads the first device's program from the cache. Regression: that executable was then
-    serialized for the second device without its kernels and failed at its first call
-    ("NOT_FOUND: Function ... not found"); now only a program compiled in the process is
-    retargeted. Both runs give the same summary."""
-    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f)
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu", "RIPJAX_CACHE_DIR": str(tmp_path / "cache"),
-           "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count=2".strip()}  # fmt: skip
-    env.pop("JAX_COMPILATION_CACHE_DIR", None)
-    summaries = []
-    for i in range(2):
-        out = tmp_path / f"s{i}"
-        r = subprocess.run([sys.executable, "-m", "ripjax.cli", "sweep", "--controller", "lqr", "--preset", "rotpen",
-                            "--n", "64", "--duration", "0.2", "--no-progress", "--no-plot", "--no-trajectories",
-                            "--format", "csv", "--devices", "2", "--out", str(out)], env=env, capture_output=True,
-                           text=True, timeout=300)  # fmt: skip
-        assert r.returncode == 0, r.stderr[-2000:]
-        s = json.loads((out / "summary.json").read_text())
-        summaries.append({k: v for k, v in s.items() if k not in ("timing", "setup")})
-    assert summaries[0] == summaries[1]
-
-
 _CACHE_SCRIPT = r"""
 import json, sys
 import jax, jax.numpy as jnp, numpy as np
@@ -244,7 +221,10 @@ def test_a_second_process_loads_every_devices_program_from_the_persistent_cache(
     program once (the second device's is retargeted in memory); the second process loads
     the first device's program from the cache and the second device's **from the same
     entry** (the cache keys an entry by its device assignment, so before, the second device
-    missed and compiled again). The results are bitwise the same."""
+    missed and compiled again). The results are bitwise the same. Also the regression test
+    of a crash: an executable loaded from the cache serializes without its kernels, so
+    retargeting it for the second device failed at the first call ("NOT_FOUND: Function
+    ... not found"; the second warm ``ripjax sweep`` on 2 devices)."""
     flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f)
     env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu",
            "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count=2".strip()}  # fmt: skip

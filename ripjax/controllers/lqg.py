@@ -13,10 +13,15 @@ Error coordinates. Both controllers act on the deviation from the upright,
 LQR weights are on ``e`` in this order, i.e. (theta, theta_dot, alpha, alpha_dot).
 
 Discrete designs use the zero-order-hold discretization ``(A_d, B_d)`` of the linear model
-at the controller sample time ``T_s`` (``control.c2d(..., "zoh")``) and ``control.dlqr``;
-continuous designs use ``control.lqr`` (and are then sampled, which is only safe when
-``T_s`` is small against the closed-loop time constants: :func:`lqr_design` reports the
-discrete closed-loop spectral radius so this can be checked).
+at the controller sample time ``T_s`` (the matrix exponential of ``[[A, B], [0, 0]] T_s``,
+what ``control.c2d(..., "zoh")`` computes) and the discrete Riccati equation
+(``scipy.linalg.solve_discrete_are``, the solver behind ``control.dlqr``); continuous
+designs solve the continuous one (``control.lqr``; they are then sampled, which is only
+safe when ``T_s`` is small against the closed-loop time constants: :func:`lqr_design`
+reports the discrete closed-loop spectral radius so this can be checked). SciPy is called
+directly, not through python-control, which would bring ``scipy.signal`` and matplotlib
+into every command (about 1 s of imports); the tests check the designs against
+python-control's.
 
 Kalman filter (LQG). Outputs ``y = C e = (theta, wrap(alpha - pi))``, measured through the
 encoder model (:mod:`ripjax.sensors`); velocities are not measured. ripjax uses the
@@ -29,7 +34,7 @@ per sample with the input applied over the previous sample (``obs.u_prev``):
 
 with ``L_f = P C^T (C P C^T + V_n)^{-1}`` and ``P`` the a-priori covariance from the DARE
 ``P = A_d P A_d^T - A_d P C^T (C P C^T + V_n)^{-1} C P A_d^T + V_d``. python-control's
-``dlqe`` returns the *predictor* gain ``L_p = A_d L_f`` (tests check that identity).
+``dlqe`` returns the *predictor* gain ``L_p = A_d L_f`` (tests check it against ``dlqe``).
 Process noise enters every state (``G = I``): ``V_d`` is 4x4, ``V_n`` 2x2 (per-sample
 covariances). The first sample initializes ``\hat e`` from the first measurement (zero
 velocities).
@@ -104,21 +109,36 @@ class LqrDesign(NamedTuple):
 
 
 def _zoh(a, b, ts):
-    import control
+    r"""Zero-order-hold discretization: :math:`\exp\left(\begin{bmatrix} A & B \\ 0 & 0
+    \end{bmatrix} T_s\right) = \begin{bmatrix} A_d & B_d \\ 0 & I \end{bmatrix}`."""
+    import scipy.linalg
 
-    sysd = control.c2d(control.ss(a, b, np.eye(4), np.zeros((4, 1))), ts, method="zoh")
-    return np.asarray(sysd.A), np.asarray(sysd.B)
+    n, m = b.shape
+    blk = np.zeros((n + m, n + m))
+    blk[:n, :n], blk[:n, n:] = a, b
+    e = scipy.linalg.expm(blk * ts)
+    return e[:n, :n], e[:n, n:]
+
+
+def _lqr_gain(a, b, Q, R, discrete: bool):
+    """``K`` (1, n) of ``u = -K x`` from the stabilizing Riccati solution: discrete
+    :math:`K = (R + B^T P B)^{-1} B^T P A`, continuous :math:`K = R^{-1} B^T P`."""
+    import scipy.linalg
+
+    if discrete:
+        p = scipy.linalg.solve_discrete_are(a, b, Q, R)
+        return np.linalg.solve(R + b.T @ p @ b, b.T @ p @ a)
+    p = scipy.linalg.solve_continuous_are(a, b, Q, R)
+    return np.linalg.solve(R, b.T @ p)
 
 
 def lqr_design(model: PlantParams, Q=THESIS_Q, R=THESIS_R, *, Ts: float = 2e-3, discrete: bool = True) -> LqrDesign:
     """LQR gain for the upright linearization of ``model`` (the controller's nominal plant).
 
-    ``discrete=True`` (default): ``control.dlqr`` on the ZOH model at ``Ts``;
-    ``discrete=False``: ``control.lqr`` on the continuous model. Q is 4x4 positive
+    ``discrete=True`` (default): the discrete LQR (``control.dlqr``) of the ZOH model at
+    ``Ts``; ``discrete=False``: the continuous LQR (``control.lqr``). Q is 4x4 positive
     semidefinite (or 4 diagonal entries), R 1x1 positive definite.
     """
-    import control
-
     Q = check_weight("Q", Q, 4, definite=False)
     R = check_weight("R", R, 1, definite=True)
     if not (np.isfinite(Ts) and Ts > 0):
@@ -126,10 +146,7 @@ def lqr_design(model: PlantParams, Q=THESIS_Q, R=THESIS_R, *, Ts: float = 2e-3, 
     lin = linearize(model, "upright")
     a, b = lin.A, lin.B
     ad, bd = _zoh(a, b, Ts)
-    if discrete:
-        k, _, _ = control.dlqr(ad, bd, Q, R)
-    else:
-        k, _, _ = control.lqr(a, b, Q, R)
+    k = _lqr_gain(ad, bd, Q, R, True) if discrete else _lqr_gain(a, b, Q, R, False)
     k = np.asarray(k).reshape(4)
     rho = float(np.max(np.abs(np.linalg.eigvals(ad - bd @ k[None, :]))))
     return LqrDesign(
@@ -139,14 +156,19 @@ def lqr_design(model: PlantParams, Q=THESIS_Q, R=THESIS_R, *, Ts: float = 2e-3, 
 
 
 def kalman_design(Ad, C, Vd=THESIS_VD, Vn=THESIS_VN):
-    """Steady-state discrete Kalman filter: ``(L_f, L_p, P)`` (see the module docstring)."""
-    import control
+    """Steady-state discrete Kalman filter: ``(L_f, L_p, P)`` (see the module docstring).
+
+    ``P`` solves the dual DARE (``scipy.linalg.solve_discrete_are(A_d^T, C^T, V_d, V_n)``),
+    ``L_f = P C^T (C P C^T + V_n)^{-1}`` and ``L_p = A_d L_f`` (``control.dlqe``'s gain)."""
+    import scipy.linalg
 
     Vd = check_weight("Vd", Vd, 4, definite=False)
     Vn = check_weight("Vn", Vn, 2, definite=True)
-    l_p, p, _ = control.dlqe(Ad, np.eye(4), C, Vd, Vn)
-    l_f = p @ C.T @ np.linalg.inv(C @ p @ C.T + Vn)
-    return l_f, np.asarray(l_p), p
+    Ad, C = np.asarray(Ad, dtype=float), np.asarray(C, dtype=float)
+    p = scipy.linalg.solve_discrete_are(Ad.T, C.T, Vd, Vn)
+    p = 0.5 * (p + p.T)
+    l_f = np.linalg.solve(C @ p @ C.T + Vn, C @ p).T  # both factors symmetric
+    return l_f, Ad @ l_f, p
 
 
 def error_state(x, theta_ref=0.0):
