@@ -20,7 +20,7 @@ from ripjax.controllers.lqg import (
     lqr_design,
     lqr_gains,
 )
-from ripjax.linear import C_ANGLES, analytic_linearization
+from ripjax.linear import C_ANGLES, linearize
 from ripjax.engine import RolloutConfig, rollout
 from ripjax.sensors import QUBE2_COUNTS, Sensor
 
@@ -30,7 +30,7 @@ TILT = np.deg2rad(15.66)  # the thesis's disturbance
 @pytest.mark.parametrize("discrete", [False, True])
 def test_lqr_gain_equals_python_control_on_the_paper_model(any_preset, discrete):
     d = lqr_design(any_preset, THESIS_Q, THESIS_R, Ts=2e-3, discrete=discrete)
-    lin = analytic_linearization(any_preset, "upright")  # independent of the jacfwd path
+    lin = linearize(any_preset, "upright")  # the Jacobian of the plant: independent of the closed form the design uses
     if discrete:
         sysd = control.c2d(control.ss(lin.A, lin.B, np.eye(4), 0), 2e-3)
         k_ref, _, _ = control.dlqr(sysd.A, sysd.B, THESIS_Q, THESIS_R)
@@ -70,7 +70,7 @@ def test_kalman_gain_equals_python_control(qube2):
 
 def test_lqr_closed_loop_eigenvalues(qube2):
     d = lqr_design(qube2, discrete=False)
-    lin = analytic_linearization(qube2, "upright")
+    lin = linearize(qube2, "upright")
     np.testing.assert_allclose(
         np.sort_complex(d.eig_continuous), np.sort_complex(np.linalg.eigvals(lin.A - lin.B @ d.K[None])), rtol=1e-9
     )

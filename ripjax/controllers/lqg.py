@@ -1,7 +1,10 @@
 r"""Stabilizers about the upright: LQR state feedback and LQG (Kalman filter + LQR).
 
-Design happens outside ``jit`` in float64 NumPy (python-control / SciPy), on the upright
-linearization of a *nominal* model (:func:`ripjax.linear.linearize`); the resulting
+Design happens outside ``jit`` in float64 NumPy (SciPy), on the upright
+linearization of a *nominal* model (the closed form :func:`ripjax.linear.analytic_linearization`,
+equal to the Jacobian of the plant, :func:`ripjax.linear.linearize`, to 2 ulp on every preset:
+tests/test_linear.py; the closed form costs microseconds where the Jacobian is a traced
+JAX program, 0.4 s of a command's start); the resulting
 arrays are the controllers' ``gains`` pytrees, so a batch of designs ``vmap``s like any
 other gains.
 
@@ -49,7 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..dynamics import wrap_angle
-from ..linear import linearize
+from ..linear import analytic_linearization
 from ..params import PlantParams
 from .base import Controller
 
@@ -143,7 +146,11 @@ def lqr_design(model: PlantParams, Q=THESIS_Q, R=THESIS_R, *, Ts: float = 2e-3, 
     R = check_weight("R", R, 1, definite=True)
     if not (np.isfinite(Ts) and Ts > 0):
         raise ValueError(f"Ts must be a finite number > 0 [s], got {Ts}")
-    lin = linearize(model, "upright")
+    try:  # float64 NumPy scalars: the closed form runs op by op on them
+        nominal = type(model)(*(float(np.asarray(v, dtype=np.float64)) for v in model))
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"lqr_design: the model's fields must be scalars (one nominal plant), got {e}") from None
+    lin = analytic_linearization(nominal, "upright")
     a, b = lin.A, lin.B
     ad, bd = _zoh(a, b, Ts)
     k = _lqr_gain(ad, bd, Q, R, True) if discrete else _lqr_gain(a, b, Q, R, False)
