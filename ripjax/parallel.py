@@ -120,6 +120,7 @@ BLOCK = 4096  # most samples a device simulates at once (a block's working set s
 _COMPILED: dict = {}
 _FRESH: dict = {}  # the keys of _COMPILED whose executable was compiled here, not loaded from the persistent cache
 _KEYS: dict = {}  # the persistent-cache key each executable of _COMPILED was looked up under
+_SIZES: dict = {}  # the per-device sizes compiled for each program family (all but the batch size)
 _HITS = threading.local()  # per thread: persistent-cache hits (n), the last cache key asked for (key), an alias
 
 
@@ -225,9 +226,25 @@ def _pool(n: int) -> ThreadPoolExecutor:
     return _POOL[0]
 
 
-def _retarget(compiled, device):
+def _cached_bytes(key, backend):
+    """The serialized executable that JAX's persistent compilation cache holds under
+    ``key`` (``None``: no cache, no entry, or JAX internals that moved)."""
+    try:
+        from jax._src import compilation_cache as cc
+
+        cache = None if key is None else cc._get_cache(backend)
+        raw = None if cache is None else cache.get(key)
+        return None if raw is None else cc.extract_executable_and_time(cc.decompress_executable(raw))[0]
+    except Exception:
+        return None
+
+
+def _retarget(compiled, device, exe: bytes | None = None):
     """``compiled`` (a one-device executable) loaded for ``device`` without compiling again,
-    or ``None`` where that is not possible.
+    or ``None`` where that is not possible. ``exe``: the serialized XLA executable to load
+    (default: ``compiled``'s own serialization, which holds its kernels only where
+    ``compiled`` was compiled in this process: pass the persistent cache's bytes,
+    :func:`_cached_bytes`, for one that was loaded from there).
 
     An XLA CPU executable is bound to the device it was compiled for, and compiling the
     same program again for each device costs the full compilation each time (seconds).
@@ -254,7 +271,7 @@ def _retarget(compiled, device):
                     return device
                 if pid[0] == "exec":
                     opts = compiler.get_compile_options(1, 1, device_assignment=np.array([[device.id]]), backend=backend)
-                    return backend.deserialize_executable(pid[1], xc.DeviceList((device,)), opts)
+                    return backend.deserialize_executable(pid[1] if exe is None else exe, xc.DeviceList((device,)), opts)
                 return super().persistent_load(pid)
 
         unloaded, args_info, no_kwargs = _Unpickler(io.BytesIO(payload), backend, [device]).load()
@@ -296,17 +313,19 @@ class DeviceMap:
     [0, per_device)`` in ``lax.map`` blocks. Every device runs **the same single-device
     program**: compiled once, for the first device, and loaded for each other device from
     its serialized executable (an XLA CPU executable runs only on the device it was compiled
-    for; :func:`_retarget`: milliseconds instead of a compilation per device; only from an
-    executable compiled in this process, since one loaded from the persistent compilation
-    cache serializes without its kernels; otherwise each device compiles, or loads its own
-    from that cache, concurrently), and called from one host
+    for; :func:`_retarget`: milliseconds instead of a compilation per device; from the
+    persistent compilation cache's bytes where the first device's program was loaded from
+    there, since such an executable serializes without its kernels), and called from one host
     thread per device. It is deliberately not an SPMD program (``shard_map``, ``jit`` with a
     ``NamedSharding``, ``pmap``): XLA compiles a multi-device module through another
     pipeline than a one-device module, and the two round differently (measured: 1-ulp
     differences in float64 integrals and, through the encoders' quantization, up to 0.2 %
     in float32 metrics). With ``per_device`` a multiple of ``lanes`` (whole SIMD vectors),
-    a sample's result is bitwise the same on 1, 2 or 4 devices. Batches of at most
-    ``lanes`` samples run on the first device only.
+    a sample's result is bitwise the same on 1, 2 or 4 devices, and in a batch of any
+    size. So a one-block batch is run by a program already compiled for up to 4 times its
+    per-device size, padded to it, rather than by a new one (a tuner's rescoring of its
+    best candidate reuses the population's program). Batches of at most ``lanes``
+    samples run on the first device only.
 
     ``example``: a batch of the shapes that :meth:`start` will get (compiles now, cached
     in the process under ``key``, default ``fn``: pass a hashable description where ``fn``
@@ -323,10 +342,18 @@ class DeviceMap:
         self.devs = devs[:n]
         self.shared = [jax.device_put(shared, d) for d in self.devs]
         opts = {"xla_cpu_prefer_vector_width": int(vector_width)} if vector_width and devs[0].platform == "cpu" else None
+        sig = jax.tree_util.tree_structure((example, shared)), tuple(
+            (np.shape(v)[1:], str(jnp.result_type(v)), getattr(v, "weak_type", False)) for v in jax.tree_util.tree_leaves(example)
+        ) + tuple((np.shape(v), str(v.dtype), getattr(v, "weak_type", False)) for v in jax.tree_util.tree_leaves(self.shared[0]))  # fmt: skip
+        family = (fn if key is None else key, self.n_blk, sig, opts and opts["xla_cpu_prefer_vector_width"])
+        if self.n_blk == 1:  # a program compiled for a larger one-block batch serves (padded)
+            bigger = [p for p in _SIZES.get(family, ()) if self.per < p <= 4 * self.per
+                      and all(((family, p), d) in _COMPILED for d in self.devs)]  # fmt: skip
+            if bigger:
+                self.per = min(bigger)
+        ck = (family, self.per)
+        _SIZES.setdefault(family, set()).add(self.per)
         args = self._split(example)
-        sig = jax.tree_util.tree_structure((args[0], shared)), tuple(
-            (v.shape, str(v.dtype), getattr(v, "weak_type", False)) for v in jax.tree_util.tree_leaves((args[0], self.shared[0])))  # fmt: skip
-        ck = (fn if key is None else key, self.per, self.n_blk, sig, opts and opts["xla_cpu_prefer_vector_width"])
         todo = [(d, a, s) for d, a, s in zip(self.devs, args, self.shared) if (ck, d) not in _COMPILED]
         if todo:  # the same program for each device that has none yet: compiled once, then retargeted
             prog = _program(fn, self.n_blk)
@@ -349,17 +376,20 @@ class DeviceMap:
                 src, todo = (ck, todo[0][0]), todo[1:]
             left = []
             for d, a, s in todo:
-                # only an executable compiled in this process: one loaded from the persistent
-                # compilation cache serializes without its kernels (measured: it loads, then
-                # fails at its first call with "NOT_FOUND: Function ... not found"); a device
-                # whose program came from that cache loads the same entry for itself
-                # (the alias below: milliseconds)
-                c = _retarget(_COMPILED[src], d) if _FRESH.get(src) else None
+                # an executable loaded from the persistent compilation cache serializes without
+                # its kernels (measured: it loads, then fails at its first call with
+                # "NOT_FOUND: Function ... not found"): it is retargeted with the cache entry's
+                # bytes (milliseconds: neither lowered nor compiled again for this device)
+                if _FRESH.get(src):
+                    c = _retarget(_COMPILED[src], d)
+                else:
+                    exe = _cached_bytes(_KEYS.get(src), d.client)
+                    c = None if exe is None else _retarget(_COMPILED[src], d, exe)
                 if c is None:
                     left.append((d, a, s))
                 else:
                     _COMPILED[(ck, d)] = c
-            if left:  # from the first device's entry of the persistent cache, else compiled for each device
+            if left:  # lowered and compiled per device (reading the first device's cache entry where it has none)
                 compile_all(left, alias=_KEYS.get(src))
             while len(_COMPILED) > 64:
                 k = next(iter(_COMPILED))

@@ -220,8 +220,8 @@ def test_a_second_process_loads_every_devices_program_from_the_persistent_cache(
     """Two processes with 2 devices on one fresh persistent cache. The first compiles the
     program once (the second device's is retargeted in memory); the second process loads
     the first device's program from the cache and the second device's **from the same
-    entry** (the cache keys an entry by its device assignment, so before, the second device
-    missed and compiled again). The results are bitwise the same. Also the regression test
+    entry**, compiling nothing (the cache keys an entry by its device assignment, so before,
+    the second device missed and compiled again). The results are bitwise the same. Also the regression test
     of a crash: an executable loaded from the cache serializes without its kernels, so
     retargeting it for the second device failed at the first call ("NOT_FOUND: Function
     ... not found"; the second warm ``ripjax sweep`` on 2 devices)."""
@@ -239,5 +239,26 @@ def test_a_second_process_loads_every_devices_program_from_the_persistent_cache(
     assert first["devices"] == second["devices"] == ["cpu:0", "cpu:1"]
     assert first["hits"] == 0 and first["compiles"] >= 1
     assert second["compiles"] == 0, second
-    assert second["hits"] == 2, second
+    assert second["hits"] >= 1, second  # the first device's entry (the second device reads its bytes)
     assert first["out"] == second["out"]
+
+
+def test_a_small_batch_reuses_a_larger_compiled_program():
+    """A one-block batch runs on a program compiled for up to 4x its per-device size
+    (padded), not on a new one; the samples' results are the same bitwise."""
+    from ripjax import parallel
+
+    def fn(x, w):
+        return jax.lax.scan(lambda c, _: (jnp.sin(c) * w + c, None), x, None, length=20)[0]
+
+    key = ("test-small-batch-reuse", 1)
+    dev = jax.local_devices()[:1]
+    x = np.linspace(0.0, 1.0, 30)
+    big = parallel.DeviceMap(fn, x, np.float64(0.5), devices=dev, key=key)
+    small = parallel.DeviceMap(fn, x[3:4], np.float64(0.5), devices=dev, key=key)
+    assert (big.per, small.per) == (32, 32) and small.compiled[0] is big.compiled[0]
+    np.testing.assert_array_equal(small.start(x[3:4]).result(), big.start(x).result()[3:4])
+    # more than 4x smaller: its own program (16 lanes) after a 100-sample one (112 lanes)
+    huge = parallel.DeviceMap(fn, np.linspace(0.0, 1.0, 100), np.float64(0.5), devices=dev, key=key + (2,))
+    tiny = parallel.DeviceMap(fn, x[:1], np.float64(0.5), devices=dev, key=key + (2,))
+    assert (huge.per, tiny.per) == (112, 16)
