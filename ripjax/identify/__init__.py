@@ -18,7 +18,6 @@ from __future__ import annotations
 import time
 from typing import NamedTuple, Sequence
 
-import numpy as np
 
 from ..params import PlantParams
 from .lm import FitConfig, FitResult, fit
