@@ -18,7 +18,6 @@ from __future__ import annotations
 import time
 from typing import NamedTuple, Sequence
 
-
 from ..params import PlantParams
 from .lm import FitConfig, FitResult, fit
 from .segments import make_segments, sample_time
