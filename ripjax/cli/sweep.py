@@ -247,7 +247,7 @@ def _run(args, model, cl, dist, rec_path, run_sweep) -> int:
         res = run_sweep(
             cl, model, dist, n=args.n, chunk=args.chunk, seed=args.seed, duration=args.duration, dt=args.dt,
             dtype=args.dtype, out=args.out, fmt=args.format, progress=_no_bar if args.no_progress else _Bar(),
-            bins=args.bins, worst=args.worst, plot=not args.no_plot,
+            bins=args.bins, worst=args.worst, plot=False,  # drawn below, by a child process
             meta={"preset": preset_name(args), "params_file": args.params, "config_file": args.config,
                   "dist_file": args.dist, "dist_preset": args.dist_preset,
                   "started": time.strftime("%Y-%m-%dT%H:%M:%S")},
@@ -262,6 +262,34 @@ def _run(args, model, cl, dist, rec_path, run_sweep) -> int:
         raise CliError(str(e)) from None
     if res is None:  # not process 0
         return 0
+    job = None
+    if args.out is not None and not args.no_plot and (res.get("sensitivity") or {}).get("ranking_by_mutual_information"):
+        from ..sweep.plot import PlotJob
+
+        job = PlotJob(Path(args.out, "summary.json"), Path(args.out, "sensitivity.png"))  # meanwhile: the replay
+    try:
+        _replay_and_record(args, res, cl, model, dist, rec_path)
+        if job is not None:
+            try:
+                job.wait()
+            except RuntimeError as e:
+                raise CliError(str(e)) from None
+            res.setdefault("files", {})["sensitivity_plot"] = "sensitivity.png"
+    finally:
+        if job is not None:
+            job.cancel()  # after an error or Ctrl-C; nothing to do once it finished
+    if args.out is not None:
+        atomic_write_text(Path(args.out, "summary.json"), json.dumps(res, indent=1))
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    _print_summary(res, args.out)
+    return 0
+
+
+def _replay_and_record(args, res, cl, model, dist, rec_path) -> None:
+    """The best, median and worst samples re-simulated with their trajectories: saved as
+    ``.npz`` in ``--out`` and recorded for Rerun (``--rerun``)."""
     want_npz = args.out is not None and not args.no_trajectories
     if want_npz or rec_path is not None:
         from ..sweep import save_best_median_worst
@@ -269,7 +297,6 @@ def _run(args, model, cl, dist, rec_path, run_sweep) -> int:
         reps = save_best_median_worst(res, cl, model, dist, args.out if want_npz else None)
         if want_npz:
             res.setdefault("files", {})["trajectories"] = [f"{r}.npz" for r in reps]
-            atomic_write_text(Path(args.out, "summary.json"), json.dumps(res, indent=1))
         if rec_path is not None:  # the best, median and worst samples, labelled with their rows
             from ..viz.recording import record_sweep
 
@@ -279,11 +306,6 @@ def _run(args, model, cl, dist, rec_path, run_sweep) -> int:
             samples = {role: sweep_sample(rep["trajectory"], picks.get(role)) for role, rep in reps.items()}
             record_sweep(samples, rec_path, params=model, name=f"sweep {res['setup']['controller']}", spawn=args.spawn)
             res["recording"] = str(rec_path)
-    if args.json:
-        print(json.dumps(res))
-        return 0
-    _print_summary(res, args.out)
-    return 0
 
 
 def _fmt(v, unit=""):

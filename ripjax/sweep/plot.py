@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["sensitivity_plot"]
+__all__ = ["sensitivity_plot", "PlotJob"]
 
 
 def sensitivity_plot(summary: dict, path: str | Path) -> Path:
@@ -53,3 +56,44 @@ def sensitivity_plot(summary: dict, path: str | Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+_CHILD = (
+    "import json, runpy, sys\n"
+    "plot = runpy.run_path(sys.argv[1])['sensitivity_plot']\n"
+    "with open(sys.argv[2]) as f:\n"
+    "    plot(json.load(f), sys.argv[3])\n"
+)
+
+
+class PlotJob:
+    """:func:`sensitivity_plot` of the summary in ``summary_path`` drawn by a child
+    process into ``path``, while this one goes on (``ripjax sweep`` replays the best,
+    median and worst samples meanwhile: matplotlib's import and the drawing, about 1.7 s on
+    the 2 cores, then cost no wall time). The child runs this file alone (not the
+    :mod:`ripjax.sweep` package, which would import JAX) and writes a temporary file
+    that :meth:`wait` renames to ``path``: a plot is never half-written."""
+
+    def __init__(self, summary_path: str | Path, path: str | Path):
+        self.path = Path(path)
+        self.tmp = self.path.with_name(f".{self.path.stem}.{os.getpid()}.tmp.png")
+        self.proc = subprocess.Popen([sys.executable, "-c", _CHILD, __file__, str(summary_path), str(self.tmp)],
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+
+    def wait(self) -> Path:
+        """Wait for the child; ``path`` once it is written (``RuntimeError`` with the
+        child's last error line where it failed)."""
+        _, err = self.proc.communicate()
+        if self.proc.returncode != 0:
+            self.tmp.unlink(missing_ok=True)
+            lines = err.decode(errors="replace").strip().splitlines()
+            raise RuntimeError(f"the sensitivity plot failed: {lines[-1] if lines else f'exit {self.proc.returncode}'}")
+        os.replace(self.tmp, self.path)
+        return self.path
+
+    def cancel(self) -> None:
+        """Stop the child (if it still runs) and remove its temporary file."""
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait()
+        self.tmp.unlink(missing_ok=True)
