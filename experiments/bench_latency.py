@@ -66,6 +66,10 @@ QUICK_COMMANDS = {  # seconds in all: what a test can afford on a shared machine
 TARGETS = {("help", "cold"): 0.5, ("help", "warm"): 0.5, ("simulate", "warm"): 2.0,
            ("tune", "cold"): 5.0, ("tune", "warm"): 2.5, ("sweep", "cold"): 10.0, ("sweep", "warm"): 5.0}  # fmt: skip
 PARTS = ("start_exit", "import", "trace", "lower", "compile", "cache_load", "write", "run")
+# single modules' import cost, each in a fresh interpreter (what the commands pay for them)
+IMPORTS = ("numpy", "ml_dtypes", "jax", "scipy.linalg", "scipy.signal", "control", "matplotlib.pyplot", "pyarrow",
+           "rerun")  # fmt: skip
+QUICK_IMPORTS = ("numpy", "ml_dtypes")
 
 
 def parse_args(argv=None):
@@ -169,6 +173,28 @@ def measure(commands: dict, trees: dict, python: str) -> list[dict]:
     return rows
 
 
+def import_cost(python: str, module: str, repeats: int = 3) -> dict:
+    """``{"module", "version", "seconds"}``: the median over ``repeats`` fresh interpreters
+    of ``module``'s cumulative ``-X importtime`` (``seconds`` None where it is not installed)."""
+    top = module.split(".")[0]
+    code = (f"import {module}, importlib.metadata as md\n"
+            f"try:\n    print(md.version(md.packages_distributions().get({top!r}, [{top!r}])[0]))\n"
+            "except Exception:\n    print('')")  # fmt: skip
+    times, version = [], None
+    for _ in range(repeats):
+        p = subprocess.run([python, "-X", "importtime", "-c", code], capture_output=True, text=True, timeout=120)
+        if p.returncode != 0:
+            return {"module": module, "version": None, "seconds": None}
+        version = p.stdout.strip() or None
+        for line in p.stderr.splitlines():
+            parts = line.split("|")
+            if len(parts) == 3 and parts[2].strip() == module:
+                times.append(int(parts[1]) * 1e-6)
+                break
+    times.sort()
+    return {"module": module, "version": version, "seconds": times[len(times) // 2] if times else None}
+
+
 def fmt(v: float) -> str:
     return f"{v:.2f}"
 
@@ -200,6 +226,11 @@ def markdown(res: dict) -> str:
             f"{'< ' + fmt(t) if t else '-'} | " + " | ".join(fmt(r["parts_s"][k]) for k in PARTS)
             + f" | {r['n_backend_compiles']} | {r['cache_hits']} |"
         )
+    lines += ["", "Single modules, each imported in a fresh interpreter (`-X importtime`, cumulative, "
+              "median of 3): what a command pays for the ones it imports.", "",
+              "| module | version | import s |", "|---|---|---|"]  # fmt: skip
+    for r in res["imports"]:
+        lines.append(f"| {r['module']} | {r['version'] or '-'} | {'-' if r['seconds'] is None else fmt(r['seconds'])} |")
     lines += ["", "The commands' own timing lines:", ""]
     for r in res["rows"]:
         if r["own_timing"]:
@@ -225,6 +256,7 @@ def main(argv=None) -> int:
     out = args.out or (Path(tempfile.mkdtemp(prefix="bench-latency-")) if args.quick else ROOT / "docs" / "results")
     load0 = _loadavg()
     rows = measure(commands, trees, args.python)
+    imports = [import_cost(args.python, m) for m in (QUICK_IMPORTS if args.quick else IMPORTS)]
     import jax
 
     sys.path.insert(0, str(ROOT / "experiments"))
@@ -239,6 +271,7 @@ def main(argv=None) -> int:
         "machine": {"cpu": _cpu_model(), "cores": os.cpu_count(), "platform": platform.platform(),
                     "jax": jax.__version__, "load_avg_before": load0, "load_avg_after": _loadavg()},  # fmt: skip
         "rows": rows,
+        "imports": imports,
     }
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench_latency.json").write_text(json.dumps(res, indent=2))

@@ -132,8 +132,16 @@ def test_bench_latency_quick_table_matches_json(tmp_path):
     res = json.loads((tmp_path / "bench_latency.json").read_text())
     md = (tmp_path / "bench_latency.md").read_text()
 
-    rows = [l for l in md.splitlines() if l.startswith("| ") and not l.startswith("| command")]
+    lines = md.splitlines()
+    imports_at = lines.index("| module | version | import s |")
+    rows = [l for l in lines[:imports_at] if l.startswith("| ") and not l.startswith("| command")]
     assert len(rows) == len(res["rows"]) == 2 * len(res["commands"])
+    imp = [l for l in lines[imports_at + 2 :] if l.startswith("| ")]
+    assert [r["module"] for r in res["imports"]] == ["numpy", "ml_dtypes"] and len(imp) == 2
+    for line, r in zip(imp, res["imports"]):
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert cells[0] == r["module"] and cells[1] == r["version"] and r["seconds"] > 0
+        assert float(cells[2]) == pytest.approx(r["seconds"], abs=0.006)
     for line, r in zip(rows, res["rows"]):
         cells = [c.strip() for c in line.strip("|").split("|")]
         assert cells[:3] == [r["command"], r["tree"], r["state"]]

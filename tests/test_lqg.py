@@ -20,7 +20,7 @@ from ripjax.controllers.lqg import (
     lqr_design,
     lqr_gains,
 )
-from ripjax.linear import C_ANGLES, linearize
+from ripjax.linear import C_ANGLES, analytic_linearization
 from ripjax.engine import RolloutConfig, rollout
 from ripjax.sensors import QUBE2_COUNTS, Sensor
 
@@ -30,7 +30,7 @@ TILT = np.deg2rad(15.66)  # the thesis's disturbance
 @pytest.mark.parametrize("discrete", [False, True])
 def test_lqr_gain_equals_python_control_on_the_paper_model(any_preset, discrete):
     d = lqr_design(any_preset, THESIS_Q, THESIS_R, Ts=2e-3, discrete=discrete)
-    lin = linearize(any_preset, "upright")  # the Jacobian of the plant: independent of the closed form the design uses
+    lin = analytic_linearization(any_preset, "upright")  # independent of the jacfwd path
     if discrete:
         sysd = control.c2d(control.ss(lin.A, lin.B, np.eye(4), 0), 2e-3)
         k_ref, _, _ = control.dlqr(sysd.A, sysd.B, THESIS_Q, THESIS_R)
@@ -39,6 +39,25 @@ def test_lqr_gain_equals_python_control_on_the_paper_model(any_preset, discrete)
     else:
         k_ref, _, _ = control.lqr(lin.A, lin.B, THESIS_Q, THESIS_R)
     np.testing.assert_allclose(d.K, np.ravel(k_ref), rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("discrete", [False, True])
+def test_designs_are_python_controls_bit_for_bit(any_preset, discrete):
+    """The designs call SciPy directly, with python-control's own operations: the same
+    bits as ``control.c2d`` + ``dlqr`` / ``lqr`` and ``dlqe`` on the same linear model (a
+    last-bit change in a gain moves the encoder-quantized loops' metrics far more than
+    round-off, so the committed results depend on it)."""
+    d = lqr_design(any_preset, THESIS_Q, THESIS_R, Ts=2e-3, discrete=discrete)
+    sysd = control.c2d(control.ss(d.A, d.B, np.eye(4), np.zeros((4, 1))), 2e-3, method="zoh")
+    np.testing.assert_array_equal(d.Ad, sysd.A)
+    np.testing.assert_array_equal(d.Bd, sysd.B)
+    k_ref = control.dlqr(sysd.A, sysd.B, THESIS_Q, THESIS_R)[0] if discrete else control.lqr(d.A, d.B, THESIS_Q, THESIS_R)[0]
+    np.testing.assert_array_equal(d.K, np.ravel(k_ref))
+    vd, vn = np.diag([1e-6, 1e-3, 1e-6, 1e-3]), 1e-6 * np.eye(2)
+    l_f, l_p, p = kalman_design(d.Ad, C_ANGLES, vd, vn)
+    l_ref, p_ref, _ = control.dlqe(d.Ad, np.eye(4), C_ANGLES, vd, vn)
+    np.testing.assert_array_equal(l_p, l_ref)
+    np.testing.assert_array_equal(p, p_ref)
 
 
 def test_lqr_gain_solves_the_riccati_equations(qube2):
@@ -70,7 +89,7 @@ def test_kalman_gain_equals_python_control(qube2):
 
 def test_lqr_closed_loop_eigenvalues(qube2):
     d = lqr_design(qube2, discrete=False)
-    lin = linearize(qube2, "upright")
+    lin = analytic_linearization(qube2, "upright")
     np.testing.assert_allclose(
         np.sort_complex(d.eig_continuous), np.sort_complex(np.linalg.eigvals(lin.A - lin.B @ d.K[None])), rtol=1e-9
     )

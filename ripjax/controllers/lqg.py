@@ -1,10 +1,7 @@
 r"""Stabilizers about the upright: LQR state feedback and LQG (Kalman filter + LQR).
 
 Design happens outside ``jit`` in float64 NumPy (SciPy), on the upright
-linearization of a *nominal* model (the closed form :func:`ripjax.linear.analytic_linearization`,
-equal to the Jacobian of the plant, :func:`ripjax.linear.linearize`, to 2 ulp on every preset:
-tests/test_linear.py; the closed form costs microseconds where the Jacobian is a traced
-JAX program, 0.4 s of a command's start); the resulting
+linearization of a *nominal* model (:func:`ripjax.linear.linearize`); the resulting
 arrays are the controllers' ``gains`` pytrees, so a batch of designs ``vmap``s like any
 other gains.
 
@@ -23,7 +20,7 @@ designs solve the continuous one (``control.lqr``; they are then sampled, which 
 safe when ``T_s`` is small against the closed-loop time constants: :func:`lqr_design`
 reports the discrete closed-loop spectral radius so this can be checked). SciPy is called
 directly, not through python-control, which would bring ``scipy.signal`` and matplotlib
-into every command (about 1 s of imports); the tests check the designs against
+into every command (docs/speed.md); the tests check the designs against
 python-control's.
 
 Kalman filter (LQG). Outputs ``y = C e = (theta, wrap(alpha - pi))``, measured through the
@@ -52,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..dynamics import wrap_angle
-from ..linear import analytic_linearization
+from ..linear import linearize
 from ..params import PlantParams
 from .base import Controller
 
@@ -128,9 +125,10 @@ def _lqr_gain(a, b, Q, R, discrete: bool):
     :math:`K = (R + B^T P B)^{-1} B^T P A`, continuous :math:`K = R^{-1} B^T P`."""
     import scipy.linalg
 
+    # the same operations as python-control's dlqr / lqr (scipy method), so the same bits
     if discrete:
         p = scipy.linalg.solve_discrete_are(a, b, Q, R)
-        return np.linalg.solve(R + b.T @ p @ b, b.T @ p @ a)
+        return scipy.linalg.solve(b.T @ p @ b + R, b.T @ p @ a)
     p = scipy.linalg.solve_continuous_are(a, b, Q, R)
     return np.linalg.solve(R, b.T @ p)
 
@@ -146,11 +144,7 @@ def lqr_design(model: PlantParams, Q=THESIS_Q, R=THESIS_R, *, Ts: float = 2e-3, 
     R = check_weight("R", R, 1, definite=True)
     if not (np.isfinite(Ts) and Ts > 0):
         raise ValueError(f"Ts must be a finite number > 0 [s], got {Ts}")
-    try:  # float64 NumPy scalars: the closed form runs op by op on them
-        nominal = type(model)(*(float(np.asarray(v, dtype=np.float64)) for v in model))
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"lqr_design: the model's fields must be scalars (one nominal plant), got {e}") from None
-    lin = analytic_linearization(nominal, "upright")
+    lin = linearize(model, "upright")
     a, b = lin.A, lin.B
     ad, bd = _zoh(a, b, Ts)
     k = _lqr_gain(ad, bd, Q, R, True) if discrete else _lqr_gain(a, b, Q, R, False)
@@ -166,16 +160,18 @@ def kalman_design(Ad, C, Vd=THESIS_VD, Vn=THESIS_VN):
     """Steady-state discrete Kalman filter: ``(L_f, L_p, P)`` (see the module docstring).
 
     ``P`` solves the dual DARE (``scipy.linalg.solve_discrete_are(A_d^T, C^T, V_d, V_n)``),
-    ``L_f = P C^T (C P C^T + V_n)^{-1}`` and ``L_p = A_d L_f`` (``control.dlqe``'s gain)."""
+    ``L_f = P C^T (C P C^T + V_n)^{-1}`` and ``L_p = A_d L_f`` (``control.dlqe``'s gain,
+    computed as it does: ``L_p^T = (C P C^T + V_n)^{-1} C P A_d^T``)."""
     import scipy.linalg
 
     Vd = check_weight("Vd", Vd, 4, definite=False)
     Vn = check_weight("Vn", Vn, 2, definite=True)
     Ad, C = np.asarray(Ad, dtype=float), np.asarray(C, dtype=float)
+    # the same operations as python-control's dlqe (scipy method), so the same bits
     p = scipy.linalg.solve_discrete_are(Ad.T, C.T, Vd, Vn)
-    p = 0.5 * (p + p.T)
-    l_f = np.linalg.solve(C @ p @ C.T + Vn, C @ p).T  # both factors symmetric
-    return l_f, Ad @ l_f, p
+    l_p = scipy.linalg.solve(C @ p @ C.T + Vn, C @ p @ Ad.T).T
+    l_f = p @ C.T @ np.linalg.inv(C @ p @ C.T + Vn)
+    return l_f, l_p, p
 
 
 def error_state(x, theta_ref=0.0):
