@@ -314,6 +314,23 @@ def test_wilson_interval_closed_forms():
     assert wilson(10, 10)[1] == 1.0 and wilson(0, 0) == (0.0, 1.0)
 
 
+def test_wilson_interval_is_scipys_bit_for_bit(rng):
+    """The closed form written out equals ``scipy.stats.binomtest(...).proportion_ci``
+    exactly (the reference, imported here only), over small and large counts and levels;
+    bad counts and levels are refused."""
+    from scipy.stats import binomtest
+
+    cases = [(0, 1), (1, 1), (0, 7), (3, 7), (7, 7), (999, 1000), (1, 10**6)]
+    cases += [(int(k), int(n)) for n in rng.integers(1, 10**7, 40) for k in rng.integers(0, n + 1, 1)]
+    for conf in (0.95, 0.5, 0.99, 0.999):
+        for k, n in cases:
+            ci = binomtest(k, n).proportion_ci(confidence_level=conf, method="wilson")
+            assert wilson(k, n, conf) == (float(ci.low), float(ci.high)), (k, n, conf)
+    for bad in ((5, 4, 0.95), (-1, 4, 0.95), (1, 4, 1.0), (1, 4, 0.0)):
+        with pytest.raises(ValueError, match="wilson: (k|confidence) must be in"):
+            wilson(*bad)
+
+
 def test_log_histogram_quantiles(rng):
     v = np.concatenate([rng.lognormal(0.0, 2.0, 20000), np.zeros(500), np.full(300, np.inf), [np.nan] * 7])
     h = LogHistogram()

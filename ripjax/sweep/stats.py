@@ -10,9 +10,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.optimize import root
-from scipy.special import expit
-from scipy.stats import binomtest
+from scipy.special import expit, ndtri
 
 __all__ = ["wilson", "LogHistogram", "mutual_information_bits", "logistic_regression"]
 
@@ -21,11 +19,23 @@ def wilson(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
     r"""Wilson score interval of a binomial proportion ``k / n`` (95 % by default),
     :math:`\frac{\hat p + z^2/2n \pm z\sqrt{\hat p(1-\hat p)/n + z^2/4n^2}}{1 + z^2/n}`, from
     ``scipy.stats.binomtest(k, n).proportion_ci(method="wilson")``; ``(0, 1)`` when ``n = 0``.
+    SciPy's operations (``scipy.stats._binomtest._binom_wilson_conf_int``, Newcombe 1998)
+    written out, so the same bits (a test compares), without importing ``scipy.stats``
+    into every sweep (its import costs more than the sweep's summary).
     """
     if n <= 0:
         return (0.0, 1.0)
-    ci = binomtest(int(k), int(n)).proportion_ci(confidence_level=confidence, method="wilson")
-    return (float(ci.low), float(ci.high))
+    k, n = int(k), int(n)
+    if not 0 <= k <= n:
+        raise ValueError(f"wilson: k must be in [0, n] = [0, {n}], got {k}")
+    if not 0 < confidence < 1:
+        raise ValueError(f"wilson: confidence must be in (0, 1), got {confidence}")
+    p = k / n
+    z = ndtri(0.5 + 0.5 * confidence)
+    denom = 2 * (n + z**2)
+    center = (2 * n * p + z**2) / denom
+    delta = z / denom * np.sqrt(4 * n * p * (1 - p) + z**2)
+    return (0.0 if k == 0 else float(center - delta), 1.0 if k == n else float(center + delta))
 
 
 class LogHistogram:
@@ -125,6 +135,8 @@ def logistic_regression(x, y, *, l2: float = 1.0, iters: int = 100) -> tuple[np.
 
     beta0 = np.zeros(a.shape[1])
     beta0[0] = math.log(y.mean() / (1 - y.mean()))
+    from scipy.optimize import root  # here: the sweep's import stays light until a fit
+
     beta = root(lambda v: a.T @ (expit(a @ v) - y) + pen * v, beta0, jac=hess, method="lm",
                 options={"xtol": 1e-14, "maxiter": iters}).x  # fmt: skip
     return beta[1:], float(beta[0])
