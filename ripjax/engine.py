@@ -397,12 +397,16 @@ def delay_ctrl_every(params: PlantParams, dt: float) -> int:
 
 def check_delay(params: PlantParams, cfg: RolloutConfig) -> None:
     """Refuse a plant input delay longer than the controller sample (the rollout holds one
-    previous command, not a queue of them). Skipped for traced parameters."""
+    previous command, not a queue of them). Skipped for traced parameters. The comparison
+    allows the rounding of the delay's own dtype: a float32 plant whose delay is the
+    sample (``float32(0.002) = 0.0020000000949...``) is that delay, not a longer one."""
     try:
-        d = np.asarray(params.delay, dtype=np.float64)
+        raw = np.asarray(params.delay)
+        d = raw.astype(np.float64)
     except (TypeError, jax.errors.TracerArrayConversionError):
         return
-    if d.size and float(d.max()) > cfg.ctrl_dt * (1 + 1e-9):
+    rel = 4 * float(np.finfo(raw.dtype).eps) if np.issubdtype(raw.dtype, np.floating) else 0.0
+    if d.size and float(d.max()) > cfg.ctrl_dt * (1 + max(1e-9, rel)):
         raise ValueError(
             f"plant field 'delay' must be <= the controller sample ctrl_dt = {cfg.ctrl_dt:g} s, got {float(d.max()):g} s"
         )

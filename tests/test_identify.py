@@ -62,6 +62,14 @@ def test_a_delay_longer_than_the_sample_is_refused(qube2):
     cfg = ripjax.RolloutConfig(duration=0.01, dt=1e-3, ctrl_every=2)
     with pytest.raises(ValueError, match=r"'delay' must be <= the controller sample ctrl_dt = 0.002 s"):
         ripjax.rollout(qube2._replace(delay=3e-3), _sequence_controller(), {"v": jnp.zeros(5)}, jnp.zeros(4), cfg)
+    # a delay of exactly one sample held in float32 rounds above 0.002: still one sample
+    p32 = jax.tree_util.tree_map(lambda v: jnp.asarray(v, jnp.float32), qube2._replace(delay=2e-3))
+    assert float(p32.delay) > 2e-3
+    res = ripjax.rollout(p32, _sequence_controller(), {"v": jnp.zeros(5, jnp.float32)}, jnp.zeros(4, jnp.float32), cfg)
+    assert bool(jnp.all(jnp.isfinite(res.x_final)))
+    with pytest.raises(ValueError, match=r"'delay' must be <= the controller sample"):  # float32 of a longer one
+        ripjax.rollout(p32._replace(delay=jnp.float32(2.001e-3)), _sequence_controller(), {"v": jnp.zeros(5)},
+                       jnp.zeros(4), cfg)  # fmt: skip
 
 
 def test_delayed_input_whole_steps_and_fractions():
