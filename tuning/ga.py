@@ -51,6 +51,7 @@ shuffle, crossover, mutation); no key is reused, so a run is a pure function of 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any, Callable, NamedTuple
 
@@ -158,16 +159,29 @@ def reflect(z):
     return jnp.where(r > 1.0, 2.0 - r, r)
 
 
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _draw(key, pop_size: int, dim: int):
+    """``(key, population)``: the key carried on and a uniform population (one program;
+    op by op, the split, unstack and draw are a program each at every start)."""
+    key, k0 = jax.random.split(key)
+    return key, jax.random.uniform(k0, (pop_size, dim), jnp.float64)
+
+
+@jax.jit
+def _split_key(key):
+    return jax.random.split(key)[0]
+
+
 def init(key, cfg: GAConfig, dim: int, fitness_fn: Callable, population=None) -> GAState:
     """Draw (or take) the initial population and evaluate it.
 
     ``fitness_fn``: ``(N, dim) -> (N,)``, lower is better. ``population``: optional
     initial population ``(P, dim)`` in ``[0, 1]`` (clipped into the cube).
     """
-    key, k0 = jax.random.split(key)
     if population is None:
-        population = jax.random.uniform(k0, (cfg.pop_size, dim), jnp.float64)
+        key, population = _draw(key, cfg.pop_size, dim)
     else:
+        key = _split_key(key)
         population = jnp.clip(jnp.asarray(population, jnp.float64), 0.0, 1.0)
         if population.shape != (cfg.pop_size, dim):
             raise GAError(f"initial population must have shape ({cfg.pop_size}, {dim}), got {population.shape}")

@@ -176,6 +176,7 @@ def _records(recs: list[dict]) -> dict:
 # the same settings and shapes (seeds, resumes, other problems) reuse the compiled programs.
 _GA_ASK = jax.jit(ga_mod.ask, static_argnums=1)
 _GA_TELL = jax.jit(lambda s, c, f, k: (lambda n: (n, ga_mod.record(n)))(ga_mod.tell(s, c, f, k)))
+_GA_RECORD = jax.jit(ga_mod.record)  # one program, not a dozen op-by-op ones at every start
 _CMA_ASK = jax.jit(cma_mod.ask, static_argnums=1)
 _CMA_TELL = jax.jit(cma_mod.tell, static_argnums=1)
 
@@ -188,7 +189,7 @@ def _ga(problem: Problem, cfg: ga_mod.GAConfig, key, z0) -> Method:
         if z0 is not None and np.shape(z0) != (cfg.pop_size, dim):
             raise TuneError(f"initial_population must have shape ({cfg.pop_size}, {dim}), got {np.shape(z0)}")
         s = ga_mod.init(key, cfg, dim, problem.fitness, z0)
-        return s, _records([ga_mod.record(s)]), cfg.pop_size * m, problem.computed(cfg.pop_size)
+        return s, _records([_GA_RECORD(s)]), cfg.pop_size * m, problem.computed(cfg.pop_size)
 
     def chunk(s, n):
         recs = []
