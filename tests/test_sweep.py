@@ -390,3 +390,22 @@ def test_summary_json_has_no_non_finite_numbers(swept):
 
     walk(swept[0])
     assert Path(swept[2] / "summary.json").exists()
+
+
+def test_plot_job_writes_the_plot_whole_or_not_at_all(swept, tmp_path):
+    """The sensitivity plot drawn by a child process: it appears under its name only once
+    complete; a failing child (an unreadable summary) raises with its error line and
+    leaves no file; a cancelled one leaves no temporary file either."""
+    from ripjax.sweep.plot import PlotJob
+
+    res, _, out = swept
+    summary = tmp_path / "summary.json"
+    summary.write_text(json.dumps(res))
+    job = PlotJob(summary, tmp_path / "s.png")
+    assert job.wait() == tmp_path / "s.png" and (tmp_path / "s.png").read_bytes()[:4] == b"\x89PNG"
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(RuntimeError, match="the sensitivity plot failed: .*JSONDecodeError"):
+        PlotJob(tmp_path / "bad.json", tmp_path / "b.png").wait()
+    job = PlotJob(summary, tmp_path / "c.png")
+    job.cancel()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.json", "s.png", "summary.json"]
