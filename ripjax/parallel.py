@@ -121,7 +121,7 @@ _COMPILED: dict = {}
 _FRESH: dict = {}  # the keys of _COMPILED whose executable was compiled here, not loaded from the persistent cache
 _KEYS: dict = {}  # the persistent-cache key each executable of _COMPILED was looked up under
 _SIZES: dict = {}  # the per-device sizes compiled for each program family (all but the batch size)
-_HITS = threading.local()  # per thread: persistent-cache hits (n), the last cache key asked for (key), an alias
+_HITS = threading.local()  # per thread: persistent-cache hits (n), the last cache key asked for (key)
 
 
 def _count_cache_hit(event, **kwargs):
@@ -132,54 +132,43 @@ def _count_cache_hit(event, **kwargs):
 jax.monitoring.register_event_listener(_count_cache_hit)
 
 
-def _install_cache_alias():
-    """Let a device's compilation read another device's entry of JAX's persistent cache.
+def _record_cache_keys():
+    """Record, per thread, the persistent-cache key of each compilation (``_HITS.key``).
 
-    The persistent cache keys an executable by its device assignment, so the same program
-    for device 1 misses where device 0's entry is there, and compiles again (seconds).
-    JAX's cache read (``jax._src.compiler._cache_read``) is wrapped: it records, per
-    thread, the key it was asked for (:func:`_compile` returns it), and where the thread
-    has an alias (another device's key, set by :func:`_compile`) and its own key misses, it
-    deserializes the alias's entry with its own compile options, that is for its own device:
-    what :func:`_retarget` does from an executable in memory, here from the bytes the
-    cache holds (the kernels included). Internals of JAX: where they are not there, nothing
-    is wrapped and each device compiles (or loads its own entry) as before.
+    JAX's cache read (``jax._src.compiler._cache_read``) is wrapped to note the key it is
+    asked for; :class:`DeviceMap` reads that entry's bytes to load the first device's
+    program for the other devices (:func:`_cached_bytes`), since the cache keys an entry
+    by its device assignment and the other devices would otherwise miss and compile again.
+    Internals of JAX: where they are not there, nothing is wrapped, no key is known, and
+    each device compiles (or loads its own entry) as before.
     """
     try:
         from jax._src import compiler
     except ImportError:
         return
     read = getattr(compiler, "_cache_read", None)
-    if read is None or getattr(read, "_ripjax_alias", False):
+    if read is None or getattr(read, "_ripjax_keys", False):
         return
 
     def _cache_read(module_name, cache_key, *args, **kwargs):
         _HITS.key = cache_key
-        out = read(module_name, cache_key, *args, **kwargs)
-        alias = getattr(_HITS, "alias", None)
-        if out[0] is None and alias is not None and alias != cache_key:
-            out = read(module_name, alias, *args, **kwargs)
-        return out
+        return read(module_name, cache_key, *args, **kwargs)
 
-    _cache_read._ripjax_alias = True
+    _cache_read._ripjax_keys = True
     compiler._cache_read = _cache_read
 
 
-_install_cache_alias()
+_record_cache_keys()
 
 
-def _compile(lowered, opts, alias=None):
+def _compile(lowered, opts):
     """``(executable, fresh, key)``: ``lowered`` compiled; whether XLA compiled it
     (``False``: loaded from JAX's persistent compilation cache; JAX records a cache hit in
     the thread that compiles); and the persistent-cache key it was looked up under
-    (``None`` where the cache is off). ``alias``: the key of the same program for another
-    device, read where this one's is missing (:func:`_install_cache_alias`)."""
+    (``None`` where the cache is off)."""
     before = getattr(_HITS, "n", 0)
-    _HITS.key, _HITS.alias = None, alias
-    try:
-        c = lowered.compile(compiler_options=opts)
-    finally:
-        _HITS.alias = None
+    _HITS.key = None
+    c = lowered.compile(compiler_options=opts)
     return c, getattr(_HITS, "n", 0) == before, _HITS.key
 
 
@@ -361,9 +350,9 @@ class DeviceMap:
             def lower(d, a, s):
                 return jax.jit(prog, in_shardings=SingleDeviceSharding(d), out_shardings=SingleDeviceSharding(d)).lower(a, s)
 
-            def compile_all(todo, alias=None):  # lowered here, compiled concurrently in the device threads (XLA compiles without the GIL)
+            def compile_all(todo):  # lowered here, compiled concurrently in the device threads (XLA compiles without the GIL)
                 low = [lower(*t) for t in todo]
-                for (d, _, _), (c, fresh, key) in zip(todo, _pool(len(low)).map(lambda lo: _compile(lo, opts, alias), low)):
+                for (d, _, _), (c, fresh, key) in zip(todo, _pool(len(low)).map(lambda lo: _compile(lo, opts), low)):
                     _COMPILED[(ck, d)] = c
                     _FRESH[(ck, d)] = fresh
                     _KEYS[(ck, d)] = key
@@ -389,8 +378,8 @@ class DeviceMap:
                     left.append((d, a, s))
                 else:
                     _COMPILED[(ck, d)] = c
-            if left:  # lowered and compiled per device (reading the first device's cache entry where it has none)
-                compile_all(left, alias=_KEYS.get(src))
+            if left:  # where retargeting is not possible: compiled (or loaded from its own cache entry) per device
+                compile_all(left)
             while len(_COMPILED) > 64:
                 k = next(iter(_COMPILED))
                 _COMPILED.pop(k)
