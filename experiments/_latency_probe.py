@@ -82,17 +82,27 @@ def main() -> int:
             except ImportError:
                 pass
 
-    from ripjax.cli import main as ripjax_main
+    import ripjax.cli as cli
 
+    def write(rc):
+        rec["rc"] = rc
+        rec["in_process_s"] = time.perf_counter() - T0
+        with open(out_path, "w") as f:
+            json.dump(rec, f)
+
+    leave = cli._leave
+
+    def write_then_leave(rc):  # the command's own end (it leaves without the interpreter's teardown)
+        write(rc)
+        leave(rc)
+
+    cli._leave = write_then_leave
     sys.argv = ["ripjax", *argv]
     try:
-        rc = ripjax_main()
+        rc = cli.main()
     except SystemExit as e:  # --help, argparse errors
         rc = e.code if isinstance(e.code, int) else 0
-    rec["rc"] = rc
-    rec["in_process_s"] = time.perf_counter() - T0
-    with open(out_path, "w") as f:
-        json.dump(rec, f)
+    write(rc)
     sys.stdout.flush()
     return rc
 

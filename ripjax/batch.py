@@ -170,3 +170,6 @@ class AxesKey:
 
     def __iter__(self):
         return iter(self.axes)
+
+    def _stable_key(self):  # for the program store's key (ripjax.programs.stable)
+        return self._key

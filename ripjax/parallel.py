@@ -50,6 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, SingleDeviceSharding
 
+from . import programs
 from .controllers.base import Controller
 from .params import PlantParams
 from .batch import ALIGN, AxesKey, prepare_batch
@@ -118,8 +119,7 @@ def set_host_device_count(n: int | None = None) -> int | None:
 
 BLOCK = 4096  # most samples a device simulates at once (a block's working set stays in the core's L2)
 _COMPILED: dict = {}
-_FRESH: dict = {}  # the keys of _COMPILED whose executable was compiled here, not loaded from the persistent cache
-_KEYS: dict = {}  # the persistent-cache key each executable of _COMPILED was looked up under
+_BLOBS: dict = {}  # per program of _COMPILED: its executable as bytes (ripjax.programs.to_bytes), loaded for other devices
 _SIZES: dict = {}  # the per-device sizes compiled for each program family (all but the batch size)
 _HITS = threading.local()  # per thread: persistent-cache hits (n), the last cache key asked for (key)
 
@@ -240,36 +240,16 @@ def _retarget(compiled, device, exe: bytes | None = None):
     The machine code does not depend on the device, so the executable is serialized and
     loaded back with ``device`` in its device assignment (what JAX's persistent cache does
     when it loads an entry; milliseconds): the same binary, hence bitwise the same results
-    on every device. Uses JAX internals (``jax.experimental.serialize_executable``'s
-    unpickler, ``jax._src.compiler.get_compile_options``); any failure returns ``None`` and
-    the caller compiles for ``device`` as before.
+    on every device (:func:`ripjax.programs.to_bytes` and :func:`~ripjax.programs.from_bytes`,
+    on JAX internals: any failure returns ``None`` and the caller compiles for ``device``).
     """
-    try:
-        import io
+    blob = programs.to_bytes(compiled, exe)
+    return None if blob is None else _load(blob, device)
 
-        from jax._src import compiler
-        from jax._src.lib import xla_client as xc
-        from jax.experimental import serialize_executable as se
 
-        payload, in_tree, out_tree = se.serialize(compiled)
-        backend = device.client
-
-        class _Unpickler(se._JaxPjrtUnpickler):
-            def persistent_load(self, pid):
-                if pid[0] == "device":  # the one device of the assignment and the shardings
-                    return device
-                if pid[0] == "exec":
-                    opts = compiler.get_compile_options(1, 1, device_assignment=np.array([[device.id]]), backend=backend)
-                    return backend.deserialize_executable(pid[1] if exe is None else exe, xc.DeviceList((device,)), opts)
-                return super().persistent_load(pid)
-
-        unloaded, args_info, no_kwargs = _Unpickler(io.BytesIO(payload), backend, [device]).load()
-        out = jax.stages.Compiled(unloaded.load(), [], in_tree.unflatten(args_info), out_tree, no_kwargs=no_kwargs)
-        if out._executable.xla_executable.local_devices() != [device]:  # not where it was asked to be: compile
-            return None
-        return out
-    except Exception:  # internals moved (another JAX version), or a backend without serialization
-        return None
+def _load(blob: bytes, device):
+    """The program of ``blob`` (:func:`ripjax.programs.to_bytes`) loaded for ``device``, or ``None``."""
+    return programs.from_bytes(blob, device)
 
 
 def _traced(tree) -> bool:
@@ -344,7 +324,7 @@ class DeviceMap:
         _SIZES.setdefault(family, set()).add(self.per)
         args = self._split(example)
         todo = [(d, a, s) for d, a, s in zip(self.devs, args, self.shared) if (ck, d) not in _COMPILED]
-        if todo:  # the same program for each device that has none yet: compiled once, then retargeted
+        if todo:  # the same program for each device that has none yet: compiled once, then loaded for the others
             prog = _program(fn, self.n_blk)
 
             def lower(d, a, s):
@@ -352,39 +332,42 @@ class DeviceMap:
 
             def compile_all(todo):  # lowered here, compiled concurrently in the device threads (XLA compiles without the GIL)
                 low = [lower(*t) for t in todo]
-                for (d, _, _), (c, fresh, key) in zip(todo, _pool(len(low)).map(lambda lo: _compile(lo, opts), low)):
+                out = list(_pool(len(low)).map(lambda lo: _compile(lo, opts), low))
+                for (d, _, _), (c, _, _) in zip(todo, out):
                     _COMPILED[(ck, d)] = c
-                    _FRESH[(ck, d)] = fresh
-                    _KEYS[(ck, d)] = key
+                return out
 
-            src = next(((ck, d) for d in devs if (ck, d) in _COMPILED and _FRESH.get((ck, d))), None)
-            if src is None:
-                src = next(((ck, d) for d in devs if (ck, d) in _COMPILED), None)
-            if src is None:
-                compile_all(todo[:1])
-                src, todo = (ck, todo[0][0]), todo[1:]
-            left = []
-            for d, a, s in todo:
-                # an executable loaded from the persistent compilation cache serializes without
-                # its kernels (measured: it loads, then fails at its first call with
-                # "NOT_FOUND: Function ... not found"): it is retargeted with the cache entry's
-                # bytes (milliseconds: neither lowered nor compiled again for this device)
-                if _FRESH.get(src):
-                    c = _retarget(_COMPILED[src], d)
-                else:
-                    exe = _cached_bytes(_KEYS.get(src), d.client)
-                    c = None if exe is None else _retarget(_COMPILED[src], d, exe)
-                if c is None:
-                    left.append((d, a, s))
-                else:
-                    _COMPILED[(ck, d)] = c
-            if left:  # where retargeting is not possible: compiled (or loaded from its own cache entry) per device
+            def load_all(todo, blob):  # the same binary for each device, loaded concurrently (~0.3 s each on CPU,
+                # without the GIL): neither lowered nor compiled again; the devices it could not be loaded for
+                loaded = list(_pool(len(todo)).map(lambda t: _load(blob, t[0]), todo)) if blob and todo else [None] * len(todo)
+                for (d, _, _), c in zip(todo, loaded):
+                    if c is not None:
+                        _COMPILED[(ck, d)] = c
+                return [t for t, c in zip(todo, loaded) if c is None]
+
+            blob, stored = _BLOBS.get(ck), None
+            if blob is None and not any((ck, d) in _COMPILED for d in devs):  # not in this process: the program store's
+                stored = programs.digest(("DeviceMap", fn, key, family[1:], self.per), todo[0][0])
+                blob = programs.load(stored)
+            left = load_all(todo, blob)
+            if left and not any((ck, d) in _COMPILED for d in devs):  # not stored (or an entry that does not load)
+                c, fresh, cache_key = compile_all(left[:1])[0]
+                # an executable loaded from JAX's persistent cache serializes without its kernels
+                # (measured: it loads, then fails at its first call with "NOT_FOUND: Function ...
+                # not found"): its bytes are that cache entry's
+                exe = None if fresh else _cached_bytes(cache_key, left[0][0].client)
+                blob = programs.to_bytes(c, exe) if fresh or exe is not None else None
+                programs.save(stored, blob)
+                left = load_all(left[1:], blob)
+            if blob is not None:
+                _BLOBS[ck] = blob
+            if left:  # where loading is not possible: compiled (or loaded from its own cache entry) per device
                 compile_all(left)
             while len(_COMPILED) > 64:
-                k = next(iter(_COMPILED))
-                _COMPILED.pop(k)
-                _FRESH.pop(k, None)
-                _KEYS.pop(k, None)
+                _COMPILED.pop(next(iter(_COMPILED)))
+            live = {k for k, _ in _COMPILED}
+            for k in [k for k in _BLOBS if k not in live]:
+                _BLOBS.pop(k)
         self.compiled = [_COMPILED[(ck, d)] for d in self.devs]
 
     def _split(self, batched):

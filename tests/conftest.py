@@ -57,7 +57,7 @@ def _free_executables_after_each_module():
     yield
     from ripjax import parallel
 
-    for d in (parallel._COMPILED, parallel._FRESH, parallel._KEYS, parallel._SIZES):  # the device runner's executables outlive jax.clear_caches()
+    for d in (parallel._COMPILED, parallel._BLOBS, parallel._SIZES):  # the device runner's executables outlive jax.clear_caches()
         d.clear()
     jax.clear_caches()
     gc.collect()

@@ -99,8 +99,36 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         install_interrupt_handling()
     rc = run_reporting_errors(parse_and_run, argv)
-    if rc == 130 and argv is None:  # the command itself after Ctrl-C: exit now, without waiting for (or crashing
-        sys.stdout.flush()  # in) JAX's compile and device threads at interpreter shutdown
-        sys.stderr.flush()
-        os._exit(130)
+    if argv is None:  # the command itself, not a test calling main()
+        _leave(rc)
     return rc
+
+
+def _flush() -> None:
+    for f in (sys.stdout, sys.stderr):
+        try:
+            f.flush()
+        except (OSError, ValueError):  # a closed pipe (``ripjax ... | head``): nothing more to say there
+            pass
+
+
+def _leave(rc) -> None:
+    """End the process now with status ``rc``, without the interpreter's teardown.
+
+    Every file a command writes is closed and ``fsync``-ed when it returns
+    (:mod:`ripjax.io`), so what is left is the interpreter freeing JAX's modules,
+    executables and threads one by one: 0.2-0.5 s of every command's wall time (measured
+    on the 2-core machine). The exit handlers still run first (rerun's flush of a
+    recording, JAX's clean-up, logging), then stdout and stderr are flushed and the process
+    leaves with ``os._exit``. After Ctrl-C (``rc`` 130) the handlers are skipped too: they
+    would wait for (or crash in) JAX's compile and device threads.
+    """
+    _flush()
+    if rc != 130:
+        import atexit
+
+        run = getattr(atexit, "_run_exitfuncs", None)
+        if run is not None:
+            run()
+    _flush()
+    os._exit(int(rc or 0))

@@ -240,6 +240,19 @@ def _check_horizon(args) -> None:
 
 
 def _run(args, model, cl, dist, rec_path, run_sweep) -> int:
+    job = None  # the sensitivity plot's child process: started now, so that it imports matplotlib meanwhile
+    if args.out is not None and not args.no_plot and (args.process_id or 0) == 0:
+        from ..sweep.plot import PlotJob
+
+        job = PlotJob(None, Path(args.out, "sensitivity.png"))
+    try:
+        return _sweep_replay_write(args, model, cl, dist, rec_path, run_sweep, job)
+    finally:
+        if job is not None:
+            job.cancel()  # after an error or Ctrl-C, or when there was nothing to plot; nothing to do once it finished
+
+
+def _sweep_replay_write(args, model, cl, dist, rec_path, run_sweep, job) -> int:
     from ..distributions import DistributionError
     from ..sweep import SweepInterrupted
 
@@ -262,22 +275,16 @@ def _run(args, model, cl, dist, rec_path, run_sweep) -> int:
         raise CliError(str(e)) from None
     if res is None:  # not process 0
         return 0
-    job = None
-    if args.out is not None and not args.no_plot and (res.get("sensitivity") or {}).get("ranking_by_mutual_information"):
-        from ..sweep.plot import PlotJob
-
-        job = PlotJob(Path(args.out, "summary.json"), Path(args.out, "sensitivity.png"))  # meanwhile: the replay
-    try:
-        _replay_and_record(args, res, cl, model, dist, rec_path)
-        if job is not None:
-            try:
-                job.wait()
-            except RuntimeError as e:
-                raise CliError(str(e)) from None
-            res.setdefault("files", {})["sensitivity_plot"] = "sensitivity.png"
-    finally:
-        if job is not None:
-            job.cancel()  # after an error or Ctrl-C; nothing to do once it finished
+    plot = job is not None and bool((res.get("sensitivity") or {}).get("ranking_by_mutual_information"))
+    if plot:
+        job.draw(Path(args.out, "summary.json"))  # drawn meanwhile: the replay
+    _replay_and_record(args, res, cl, model, dist, rec_path)
+    if plot:
+        try:
+            job.wait()
+        except RuntimeError as e:
+            raise CliError(str(e)) from None
+        res.setdefault("files", {})["sensitivity_plot"] = "sensitivity.png"
     if args.out is not None:
         atomic_write_text(Path(args.out, "summary.json"), json.dumps(res, indent=1))
     if args.json:

@@ -51,7 +51,10 @@ def sensitivity_plot(summary: dict, path: str | Path) -> Path:
     fig.suptitle(
         f"{setup.get('controller', '')}: success {100 * (rate or 0):.1f} % of {summary['accepted']} plants", fontsize=10
     )
-    fig.tight_layout()
+    # fixed margins in inches (the layout engine, ``tight_layout``, draws the figure once more: ~0.3 s)
+    w, h = fig.get_size_inches()
+    fig.subplots_adjust(left=0.62 / w, right=1 - 0.15 / w, bottom=0.5 / h, top=1 - 0.5 / h, wspace=0.9 / 3.0,
+                        hspace=0.75 / 2.2)  # fmt: skip
     path = Path(path)
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -59,31 +62,61 @@ def sensitivity_plot(summary: dict, path: str | Path) -> Path:
 
 
 _CHILD = (
-    "import json, runpy, sys\n"
+    "import json, os, runpy, sys\n"
+    "if sys.argv[3] == 'nice' and hasattr(os, 'nice'):\n"
+    "    os.nice(10)\n"  # started early: imports at low priority while the parent's rollouts run
     "plot = runpy.run_path(sys.argv[1])['sensitivity_plot']\n"
-    "with open(sys.argv[2]) as f:\n"
-    "    plot(json.load(f), sys.argv[3])\n"
+    "import matplotlib\n"
+    "matplotlib.use('Agg')\n"
+    "import matplotlib.pyplot\n"  # imported while the parent still works
+    "src = sys.stdin.readline().rstrip('\\n')\n"
+    "if src:\n"
+    "    with open(src) as f:\n"
+    "        plot(json.load(f), sys.argv[2])\n"
 )
 
 
 class PlotJob:
     """:func:`sensitivity_plot` of the summary in ``summary_path`` drawn by a child
-    process into ``path``, while this one goes on (``ripjax sweep`` replays the best,
-    median and worst samples meanwhile: matplotlib's import and the drawing, about 1.7 s on
-    the 2 cores, then cost no wall time). The child runs this file alone (not the
-    :mod:`ripjax.sweep` package, which would import JAX) and writes a temporary file
-    that :meth:`wait` renames to ``path``: a plot is never half-written."""
+    process into ``path``, while this one goes on: matplotlib's import and the drawing
+    (about 1.7 s on the 2 cores) then cost no wall time. The child runs this file alone
+    (not the :mod:`ripjax.sweep` package, which would import JAX) and writes a temporary
+    file that :meth:`wait` renames to ``path``: a plot is never half-written.
 
-    def __init__(self, summary_path: str | Path, path: str | Path):
+    ``summary_path=None`` starts the child before the summary exists (``ripjax sweep``
+    starts it with the sweep, at low priority, so that matplotlib is imported while the
+    rollouts run and the device programs load); :meth:`draw` then hands it the summary.
+    """
+
+    def __init__(self, summary_path: str | Path | None, path: str | Path):
         self.path = Path(path)
         self.tmp = self.path.with_name(f".{self.path.stem}.{os.getpid()}.tmp.png")
-        self.proc = subprocess.Popen([sys.executable, "-c", _CHILD, __file__, str(summary_path), str(self.tmp)],
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+        nice = "nice" if summary_path is None else "-"
+        self.proc = subprocess.Popen([sys.executable, "-c", _CHILD, __file__, str(self.tmp), nice], stdin=subprocess.PIPE,
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+        self.sent = False
+        if summary_path is not None:
+            self.draw(summary_path)
+
+    def draw(self, summary_path: str | Path) -> None:
+        """Hand the child the summary to draw (once)."""
+        if "\n" in str(summary_path):
+            raise ValueError(f"PlotJob: a summary path with a line break: {str(summary_path)!r}")
+        if not self.sent:
+            self.sent = True
+            try:
+                self.proc.stdin.write(f"{summary_path}\n".encode())
+                self.proc.stdin.close()
+            except OSError:  # the child already died: wait() reports its error
+                pass
 
     def wait(self) -> Path:
         """Wait for the child; ``path`` once it is written (``RuntimeError`` with the
         child's last error line where it failed)."""
-        _, err = self.proc.communicate()
+        if not self.sent:
+            raise RuntimeError("PlotJob.wait: no summary was handed to the child (PlotJob.draw)")
+        err = self.proc.stderr.read()
+        self.proc.wait()
         if self.proc.returncode != 0:
             self.tmp.unlink(missing_ok=True)
             lines = err.decode(errors="replace").strip().splitlines()
@@ -96,4 +129,10 @@ class PlotJob:
         if self.proc.poll() is None:
             self.proc.kill()
         self.proc.wait()
+        for f in (self.proc.stdin, self.proc.stderr):
+            if f is not None and not f.closed:
+                try:
+                    f.close()
+                except OSError:
+                    pass
         self.tmp.unlink(missing_ok=True)

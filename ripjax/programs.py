@@ -1,0 +1,339 @@
+"""A store of compiled programs, found without tracing them: a warm start loads, not traces.
+
+Why. JAX's persistent compilation cache (:mod:`ripjax.compile_cache`) skips XLA's
+compilation, but its key is the lowered program: to find an entry, every process still
+traces the Python function and lowers it to StableHLO first. For a rollout scan vmapped
+over a batch that is most of a warm command's time (measured on the 2-core machine: the
+sweep's two programs trace in 0.6 s each and lower in 0.2-0.3 s, against 0.3-0.4 s to load
+them). This store keys a program by **what it was built from** instead (:func:`digest`),
+and holds the serialized executable with its input/output trees, so that a later process
+loads it in milliseconds without tracing, lowering or looking in JAX's cache.
+
+The key (:func:`digest`) covers everything a trace can depend on:
+
+- the function, canonicalized by :func:`stable`: its code (bytecode, constants and names,
+  nested code included), its closure's values and its defaults, recursively; plain values
+  (numbers exactly, strings, arrays by dtype/shape/bytes), tuples, lists, dicts, frozen
+  dataclasses and named tuples by their fields, enums, functions, ``functools.partial``,
+  and objects that say what they are (``_stable_key()``). Anything else, and any function
+  or class defined outside :data:`PACKAGES` (a user's script: its code is not in the key
+  below), makes the program **not stored** (:class:`Unstable`): it is traced as usual;
+- the caller's description of the arguments (shapes, dtypes, trees, sizes, options);
+- the source of :data:`PACKAGES` (every ``.py`` file: an edit starts new entries, so the
+  globals a function reads and the functions it calls are covered), the versions of
+  Python, JAX, jaxlib, NumPy, optax and SciPy, JAX's configuration (``jax_enable_x64``, the
+  PRNG implementation, ...), ``XLA_FLAGS`` and the backend (platform, version, device kind).
+
+Where: a ``ripjax-programs`` folder inside JAX's persistent-cache folder
+(``jax_compilation_cache_dir``), so that the store is on exactly when that cache is (the
+CLI turns it on, :func:`ripjax.compile_cache.enable`; ``RIPJAX_CACHE_DIR=off`` turns both
+off) and a test session's fresh cache folder starts an empty store. An entry is written
+atomically (temporary file + rename), one file per key, about the size of the compiled
+program (0.1-1 MB); a missing, truncated or unreadable entry is ignored (traced and
+written again). Loading an entry runs an XLA executable, as JAX's own cache does: the
+folder must be trusted like that cache.
+
+A loaded program is the **same binary** the first process compiled, so its results are
+bitwise those of a traced one (tests). Standard library and NumPy at import; JAX inside
+the functions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import functools
+import hashlib
+import io
+import logging
+import os
+import pickle
+import sys
+import types
+from importlib import metadata, util
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["PACKAGES", "Unstable", "stable", "digest", "store_dir", "to_bytes", "from_bytes", "load", "save"]
+
+PACKAGES = ("ripjax", "tuning")  # whose source the key covers: functions and classes from these only
+_EXTERNAL = ("jax", "jaxlib", "numpy", "optax", "scipy")  # their versions are in the key
+_FOLDER = "ripjax-programs"
+_FORMAT = 1  # bump when an entry's layout changes
+
+
+class Unstable(TypeError):
+    """An object with no canonical description (:func:`stable`): the program is not stored."""
+
+
+def _pkg(module: str | None) -> str:
+    return (module or "").split(".", 1)[0]
+
+
+def _code(co: types.CodeType) -> tuple:
+    consts = tuple(_code(c) if isinstance(c, types.CodeType) else ("const", type(c).__name__, repr(c))
+                   for c in co.co_consts)  # fmt: skip
+    return ("code", co.co_qualname if hasattr(co, "co_qualname") else co.co_name,
+            hashlib.sha256(co.co_code).hexdigest(), consts, co.co_names, co.co_varnames, co.co_freevars)  # fmt: skip
+
+
+def _array(a: np.ndarray) -> tuple:
+    a = np.ascontiguousarray(a)
+    if a.dtype == object:
+        raise Unstable("an object array")
+    return ("array", a.dtype.str, a.shape, hashlib.sha256(a.tobytes()).hexdigest())
+
+
+def _canon(obj, seen: tuple):
+    if id(obj) in seen:
+        raise Unstable("a self-referencing object")
+    if obj is None or isinstance(obj, (bool, int, str, bytes)):
+        return (type(obj).__name__, obj)
+    if isinstance(obj, float):
+        return ("float", float.hex(obj))
+    if isinstance(obj, complex):
+        return ("complex", float.hex(obj.real), float.hex(obj.imag))
+    if isinstance(obj, (np.generic, np.ndarray)):
+        return _array(np.asarray(obj))
+    if isinstance(obj, np.dtype):
+        return ("dtype", obj.str)
+    seen = seen + (id(obj),)
+    if isinstance(obj, enum.Enum):
+        return ("enum", _where(type(obj)), obj.name)
+    if isinstance(obj, type):
+        return ("type", _where(obj))
+    if isinstance(obj, tuple) and hasattr(obj, "_fields"):  # a named tuple
+        return ("namedtuple", _where(type(obj)), tuple(_canon(v, seen) for v in obj))
+    if isinstance(obj, (tuple, list)):
+        return (type(obj).__name__, tuple(_canon(v, seen) for v in obj))
+    if isinstance(obj, (set, frozenset)):
+        return (type(obj).__name__, tuple(sorted(repr(_canon(v, seen)) for v in obj)))
+    if isinstance(obj, dict):
+        return ("dict", tuple((_canon(k, seen), _canon(v, seen)) for k, v in obj.items()))
+    if isinstance(obj, functools.partial):
+        return ("partial", _canon(obj.func, seen), _canon(obj.args, seen), _canon(obj.keywords, seen))
+    if isinstance(obj, types.FunctionType):
+        if _pkg(obj.__module__) not in PACKAGES:
+            raise Unstable(f"function {obj.__module__}.{obj.__qualname__} is outside {PACKAGES}")
+        cells = tuple(_canon(c.cell_contents, seen) for c in obj.__closure__ or ())
+        return ("function", obj.__module__, _code(obj.__code__), cells, _canon(obj.__defaults__, seen),
+                _canon(obj.__kwdefaults__, seen))  # fmt: skip
+    if isinstance(obj, types.BuiltinFunctionType) or (
+        callable(obj) and _pkg(getattr(obj, "__module__", None)) in _EXTERNAL and hasattr(obj, "__qualname__")
+    ):  # jnp.sin, np.sqrt, math.exp: named by module and name (their library's version is in the key)
+        mod = getattr(obj, "__module__", None) or ""
+        if _pkg(mod) not in _EXTERNAL + ("math", "builtins", "operator"):
+            raise Unstable(f"callable {mod}.{obj.__qualname__}")
+        return ("callable", mod, obj.__qualname__)
+    if isinstance(obj, types.MethodType):
+        return ("method", _canon(obj.__self__, seen), _canon(obj.__func__, seen))
+    own = getattr(type(obj), "_stable_key", None)
+    if own is not None:
+        return ("object", _where(type(obj)), _canon(own(obj), seen))
+    if dataclasses.is_dataclass(obj):
+        return ("dataclass", _where(type(obj)),
+                tuple((f.name, _canon(getattr(obj, f.name), seen)) for f in dataclasses.fields(obj)))  # fmt: skip
+    if hasattr(obj, "__array__") and hasattr(obj, "dtype") and hasattr(obj, "shape"):  # a jax.Array (concrete)
+        try:
+            return _array(np.asarray(obj))
+        except Exception as e:  # a tracer
+            raise Unstable(f"array {type(obj).__name__}") from e
+    if type(obj).__name__ == "PyTreeDef":
+        return ("treedef", str(obj))
+    raise Unstable(f"no canonical form for {type(obj).__module__}.{type(obj).__qualname__}")
+
+
+def _where(cls: type) -> str:
+    if _pkg(cls.__module__) not in PACKAGES + _EXTERNAL + ("builtins",):
+        raise Unstable(f"class {cls.__module__}.{cls.__qualname__} is outside {PACKAGES}")
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+def stable(obj) -> str:
+    """A canonical text of ``obj`` that is the same in every process for equal values
+    (see the module docstring); raises :class:`Unstable` where there is none."""
+    return repr(_canon(obj, ()))
+
+
+@functools.cache
+def _sources() -> str:
+    """SHA-256 of every ``.py`` file (path and content) of :data:`PACKAGES` that is installed."""
+    h = hashlib.sha256()
+    for name in PACKAGES:
+        spec = util.find_spec(name)
+        if spec is None or not spec.submodule_search_locations:
+            continue
+        for root in spec.submodule_search_locations:
+            for p in sorted(Path(root).rglob("*.py")):
+                h.update(str(p.relative_to(root)).encode() + b"\0" + p.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def _versions() -> tuple:
+    out = [("python", sys.version)]
+    for d in _EXTERNAL:
+        try:
+            out.append((d, metadata.version(d)))
+        except metadata.PackageNotFoundError:
+            out.append((d, None))
+    return tuple(out)
+
+
+_CONFIG_SKIP = ("cache", "log", "debug", "explain", "profil", "traceback", "dump")  # settings that do not change a program
+
+
+def _environment(device) -> tuple:
+    import jax
+
+    config = tuple(sorted((k, repr(v)) for k, v in jax.config.values.items()
+                          if not any(s in k for s in _CONFIG_SKIP)))  # fmt: skip
+    client = device.client
+    return (_FORMAT, _sources(), _versions(), config, os.environ.get("XLA_FLAGS", ""),
+            client.platform, client.platform_version, device.device_kind)  # fmt: skip
+
+
+def digest(what, device) -> str | None:
+    """The store's key of the program built from ``what`` (the function and every other
+    input of the trace that is not an array's value) for ``device``'s backend, or ``None``
+    where ``what`` has no canonical form (:class:`Unstable`) or the store is off."""
+    if store_dir() is None:
+        return None
+    try:
+        text = stable(what)
+    except Unstable as e:
+        logging.getLogger(__name__).debug("not stored: %s", e)
+        return None
+    return hashlib.sha256(repr((text, _environment(device))).encode()).hexdigest()
+
+
+def store_dir() -> Path | None:
+    """The store's folder: ``ripjax-programs`` inside JAX's persistent-cache folder (``None``
+    while that cache is off)."""
+    try:
+        import jax
+
+        folder = jax.config.jax_compilation_cache_dir
+        on = jax.config.jax_enable_compilation_cache
+    except AttributeError:
+        return None
+    if not folder or not on or "://" in str(folder):  # a remote (gs://, ...) cache: not for this store
+        return None
+    return Path(folder) / _FOLDER
+
+
+# ---- executables to bytes and back ---------------------------------------------------------
+
+
+def to_bytes(compiled, exe: bytes | None = None) -> bytes | None:
+    """``compiled`` (a one-device :class:`jax.stages.Compiled`) as bytes for :func:`from_bytes`,
+    or ``None`` where it cannot be serialized. ``exe``: the serialized XLA executable to put in
+    (default: ``compiled``'s own, which holds its machine code only where ``compiled`` was
+    compiled in this process: one loaded from JAX's persistent cache serializes without its
+    kernels, so pass that cache entry's bytes).
+
+    What ``jax.experimental.serialize_executable.serialize`` writes, with the input/output
+    trees pickled in."""
+    try:
+        import jax
+
+        unloaded = compiled._executable._unloaded_executable
+        if unloaded is None or compiled._params.const_args:
+            return None
+        args_info_flat, in_tree = jax.tree_util.tree_flatten(compiled.args_info)
+        with io.BytesIO() as f:
+            _writer()(f, exe).dump((unloaded, args_info_flat, compiled._no_kwargs))
+            payload = f.getvalue()
+        return pickle.dumps((payload, in_tree, compiled.out_tree), protocol=pickle.HIGHEST_PROTOCOL)
+    except Exception:  # internals moved (another JAX version), a backend without serialization, an unpicklable tree
+        return None
+
+
+def from_bytes(blob: bytes, device):
+    """The program of :func:`to_bytes`'s ``blob`` loaded for ``device`` (any device of the same
+    backend: the machine code does not depend on which), or ``None`` where that fails."""
+    try:
+        import jax
+
+        payload, in_tree, out_tree = pickle.loads(blob)
+        unloaded, args_info, no_kwargs = _reader()(io.BytesIO(payload), device).load()
+        out = jax.stages.Compiled(unloaded.load(), [], in_tree.unflatten(args_info), out_tree, no_kwargs=no_kwargs)
+        if out._executable.xla_executable.local_devices() != [device]:
+            return None
+        return out
+    except Exception:
+        return None
+
+
+@functools.cache
+def _writer():
+    """JAX's executable pickler, with the executable's bytes given (``exe``) where not ``None``."""
+    from jax.experimental import serialize_executable as se
+    from jax._src.lib import xla_client as xc
+
+    class Writer(se._JaxPjrtPickler):
+        def __init__(self, file, exe):
+            super().__init__(file)
+            self.exe = exe
+
+        def persistent_id(self, obj):
+            if self.exe is not None and isinstance(obj, xc.LoadedExecutable):
+                return ("exec", self.exe)
+            return super().persistent_id(obj)
+
+    return Writer
+
+
+@functools.cache
+def _reader():
+    """JAX's executable unpickler, loading onto the one ``device`` given (the device of the
+    assignment and of the shardings, whatever device the executable was compiled for)."""
+    from jax.experimental import serialize_executable as se
+    from jax._src import compiler
+    from jax._src.lib import xla_client as xc
+
+    class Reader(se._JaxPjrtUnpickler):
+        def __init__(self, file, device):
+            super().__init__(file, device.client, [device])
+            self.device = device
+
+        def persistent_load(self, pid):
+            if pid[0] == "device":
+                return self.device
+            if pid[0] == "exec":
+                opts = compiler.get_compile_options(1, 1, device_assignment=np.array([[self.device.id]]),
+                                                    backend=self.backend)  # fmt: skip
+                return self.backend.deserialize_executable(pid[1], xc.DeviceList((self.device,)), opts)
+            return super().persistent_load(pid)
+
+    return Reader
+
+
+# ---- the store -----------------------------------------------------------------------------
+
+
+def load(key: str | None) -> bytes | None:
+    """The stored bytes under ``key`` (:func:`digest`), or ``None``."""
+    folder = store_dir()
+    if key is None or folder is None:
+        return None
+    try:
+        return (folder / f"{key}.pkl").read_bytes()
+    except OSError:
+        return None
+
+
+def save(key: str | None, blob: bytes | None) -> bool:
+    """Store ``blob`` (:func:`to_bytes`) under ``key``; ``False`` where it was not written
+    (no key, store off, a folder that cannot be written: never an error)."""
+    folder = store_dir()
+    if key is None or blob is None or folder is None:
+        return False
+    try:
+        from .io import atomic_write_bytes
+
+        folder.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(folder / f"{key}.pkl", blob)
+        return True
+    except OSError:
+        return False

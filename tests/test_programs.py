@@ -1,0 +1,184 @@
+"""The program store (ripjax/programs.py): keys without tracing, and loads the same binary."""
+
+import dataclasses
+import functools
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ripjax
+from ripjax import programs
+from ripjax.closed_loop import build
+from ripjax.controllers.lqg import lqg_controller, lqr_controller
+from ripjax.engine import RolloutConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# ---- the canonical description ---------------------------------------------------------
+
+
+def test_equal_values_have_one_text_and_different_values_another():
+    cfg = RolloutConfig(duration=1.0)
+    assert programs.stable(cfg) == programs.stable(RolloutConfig(duration=1.0))
+    assert programs.stable(cfg) != programs.stable(RolloutConfig(duration=1.0, dt=5e-4))
+    assert programs.stable(0.1) != programs.stable(np.nextafter(0.1, 1.0).item())  # floats exactly
+    assert programs.stable(1) != programs.stable(1.0) != programs.stable(True)
+    assert programs.stable(np.zeros(3)) != programs.stable(np.zeros(3, np.float32))
+    assert programs.stable(np.zeros(3)) != programs.stable(np.zeros((3, 1)))
+    assert programs.stable((1, 2)) != programs.stable([1, 2])
+    assert programs.stable(lqr_controller()) != programs.stable(lqg_controller())
+
+
+def test_a_closure_is_described_by_its_code_and_its_captured_values():
+    from ripjax.distributions import dist_preset
+    from ripjax.sweep.runner import _one_sample, _setup
+
+    p = ripjax.preset("rotpen")
+    cl = build("lqr", p, preset_name="rotpen")
+
+    def sample_fn(duration, dtype):
+        spec, cfg, with_sensor, _, _ = _setup(cl, p, dist_preset("thesis"), duration, 1e-3, jnp.dtype(dtype))
+        return programs.stable(_one_sample(cfg, cl.controller, spec, jnp.dtype(dtype), with_sensor))
+
+    a, b, c = sample_fn(1.0, "float64"), sample_fn(2.0, "float64"), sample_fn(1.0, "float32")
+    assert len({a, b, c}) == 3
+    assert a == sample_fn(1.0, "float64")
+
+
+def _outside(x):
+    return x + 1
+
+
+@dataclasses.dataclass(frozen=True)
+class _Settings:  # a class outside ripjax: its methods' code is not in the key
+    k: float = 1.0
+
+
+def test_code_from_outside_the_packages_is_not_stored():
+    """A function or class from a user's script (here: this test module) is not covered by
+    the key's source hash, so a program built from it is never stored."""
+    for obj in (_outside, lambda x: x, functools.partial(_outside, 1), _Settings(), (1.0, _outside), object()):
+        with pytest.raises(programs.Unstable):
+            programs.stable(obj)
+        assert programs.digest(("test", obj), jax.local_devices()[0]) is None
+
+
+@pytest.fixture
+def store(tmp_path):
+    """The program store in ``tmp_path`` (``jax_compilation_cache_dir``: JAX's own cache
+    keeps the folder it started with)."""
+    old = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+    yield tmp_path / "ripjax-programs"
+    jax.config.update("jax_compilation_cache_dir", old)
+
+
+def test_the_key_follows_the_source_and_the_configuration(monkeypatch, store):
+    dev = jax.local_devices()[0]
+    what = ("test", RolloutConfig(), lqr_controller())
+    k = programs.digest(what, dev)
+    assert k is not None and k == programs.digest(what, dev)
+    monkeypatch.setattr(programs, "_sources", lambda: "an edited tree")
+    assert programs.digest(what, dev) not in (None, k)
+    monkeypatch.undo()
+    assert programs.digest(what, dev) == k
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") + " --xla_cpu_enable_fast_math=false")
+    assert programs.digest(what, dev) not in (None, k)
+
+
+def test_the_store_is_off_with_the_persistent_cache():
+    old = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", None)
+    try:
+        assert programs.store_dir() is None
+        assert programs.digest(("test", 1), jax.local_devices()[0]) is None
+        assert not programs.save("abc", b"x")
+    finally:
+        jax.config.update("jax_compilation_cache_dir", old)
+
+
+# ---- two processes, one store ------------------------------------------------------------
+
+_SCRIPT = r"""
+import json, sys
+import jax, numpy as np
+jax.config.update("jax_compilation_cache_dir", sys.argv[1])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+import ripjax
+from ripjax import parallel
+from ripjax.closed_loop import build
+events = {"traces": 0, "compiles": 0}
+def on_duration(event, duration, fun_name="", **kw):  # the device runner's program only (its function: "program")
+    if "program" in str(fun_name):
+        events["traces"] += event == "/jax/core/compile/jaxpr_trace_duration"
+        events["compiles"] += event == "/jax/core/compile/backend_compile_duration"
+jax.monitoring.register_event_duration_secs_listener(on_duration)
+p = ripjax.preset("rotpen")
+cl = build("lqg", p, preset_name="rotpen")
+cfg = cl.rollout_config(0.3)
+x0 = np.zeros((40, 4)); x0[:, 2] = np.linspace(-0.2, 0.2, 40)
+jax.block_until_ready(jax.device_put(x0))
+res = parallel.sharded_rollout_batch(p, cl.controller, cl.gains, x0, cfg)
+out = {k: np.asarray(v).tolist() for k, v in res.metrics._asdict().items()}
+print(json.dumps({**events, "out": out,
+                  "devices": [str(c._executable.xla_executable.local_devices()[0]) for c in parallel._COMPILED.values()]}))
+"""
+
+
+def _run(cache: Path):
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f)
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu",
+           "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count=2".strip()}  # fmt: skip
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    r = subprocess.run([sys.executable, "-c", _SCRIPT, str(cache)], env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_a_second_process_loads_the_program_without_tracing_it(tmp_path):
+    """The first process traces, compiles and stores the rollout program (one entry); the
+    second loads it on both devices without tracing or compiling it (not even a load from
+    JAX's cache, which is a "compilation" too), and its results are bitwise the first's. A corrupt entry is traced again and rewritten."""
+    cache = tmp_path / "cache"
+    first = _run(cache)
+    entries = sorted((cache / "ripjax-programs").glob("*.pkl"))
+    assert first["traces"] == 1 and first["compiles"] >= 1 and len(entries) == 1
+    second = _run(cache)
+    assert (second["traces"], second["compiles"]) == (0, 0), second
+    assert second["devices"] == first["devices"] == ["cpu:0", "cpu:1"]
+    assert second["out"] == first["out"]
+    good = entries[0].read_bytes()
+    entries[0].write_bytes(good[: len(good) // 2])  # truncated
+    third = _run(cache)
+    assert third["traces"] == 1 and third["out"] == first["out"]
+    assert len(entries[0].read_bytes()) > len(good) // 2  # written again, whole
+
+
+def test_a_loaded_program_is_the_same_binary_as_a_traced_one(store):
+    """In one process: the store's bytes loaded for a device run bitwise like the program
+    compiled from the trace."""
+    from ripjax import parallel
+
+    p = ripjax.preset("qube2")
+    cl = build("lqr", p, preset_name="qube2")
+    cfg = cl.rollout_config(0.2)
+    x0 = np.zeros((16, 4))
+    x0[:, 2] = np.linspace(-0.1, 0.1, 16)
+    dev = jax.local_devices()[:1]
+    m, batched = parallel._rollout_map(p, cl.controller, cl.gains, x0, cfg, None, None, None, None, dev, 512, 4096)
+    traced = m.start(batched).result()
+    (blob,) = [b for b in parallel._BLOBS.values()]
+    loaded = programs.from_bytes(blob, dev[0])
+    assert loaded is not None
+    again = parallel.Pending([parallel._pool(1).submit(loaded, m._split(batched)[0], m.shared[0])], m.b).result()
+    for u, v in zip(jax.tree_util.tree_leaves(traced), jax.tree_util.tree_leaves(again)):
+        np.testing.assert_array_equal(u, v)
+    assert len(list(store.glob("*.pkl"))) == 1
