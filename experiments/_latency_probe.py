@@ -9,7 +9,9 @@ Usage: ``python -X importtime experiments/_latency_probe.py OUT.json -- ARGS...`
 - ``trace_s``, ``lower_s``, ``backend_compile_s``: JAX's ``jax.monitoring`` duration events
   (``jaxpr_trace_duration``, ``jaxpr_to_mlir_module_duration``,
   ``backend_compile_duration``; the last includes a persistent-cache load, reported
-  apart as ``cache_load_s``), ``n_backend_compiles`` and ``cache_hits``;
+  apart as ``cache_load_s``), ``n_backend_compiles`` and ``cache_hits``; ``store_load_s``:
+  programs loaded from ripjax's program store (``ripjax.programs.LOAD_EVENT``: not traced,
+  lowered or compiled);
 - ``write_s``: time inside ``ripjax.io``'s atomic writers and the sweep's Parquet writer;
 - ``rc``: the command's exit status.
 
@@ -31,6 +33,7 @@ EVENTS = {
     "jaxpr_to_mlir_module_duration": "lower_s",
     "backend_compile_duration": "backend_compile_s",
     "cache_retrieval_time_sec": "cache_load_s",
+    "load_duration": "store_load_s",  # ripjax.programs.LOAD_EVENT: programs loaded from the program store
 }
 
 

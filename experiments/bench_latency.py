@@ -10,7 +10,7 @@ run), and is broken down into:
 - ``import``: every module import (``-X importtime``, top-level entries summed);
 - ``trace``, ``lower``: JAX tracing to jaxprs and lowering to StableHLO (``jax.monitoring``);
 - ``compile``: XLA compilation (``backend_compile_duration`` less ``cache_load``);
-- ``cache_load``: loading executables from the persistent compilation cache;
+- ``cache_load``: loading executables from the persistent compilation cache and from ripjax's program store (``ripjax.programs``: not traced or lowered);
 - ``write``: ``ripjax.io``'s atomic writers and the sweep's Parquet writer;
 - ``run``: the rest of the in-process time: the rollouts, the controller design, the
   Python around them (the command's own timing line is kept in ``own_timing``).
@@ -130,7 +130,7 @@ def run_once(python: str, src: Path, args: list[str], cache: Path, work: Path) -
         "trace": rec["trace_s"],
         "lower": rec["lower_s"],
         "compile": compile_s,
-        "cache_load": rec["cache_load_s"],
+        "cache_load": rec["cache_load_s"] + rec.get("store_load_s", 0.0),
         "write": rec["write_s"],
     }
     parts["run"] = max(0.0, rec["in_process_s"] - sum(v for k, v in parts.items() if k != "start_exit"))

@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import programs
 from .controllers.base import Controller, Observation
 from .dynamics import INPUTS
 from .integrate import delayed_input, rk4_step, state_from_tuple, state_to_tuple
@@ -426,7 +427,7 @@ def default_key(key):
     return jax.random.key(0) if key is None else key
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "controller", "disturbance"))
+@functools.partial(programs.jit, static_argnames=("cfg", "controller", "disturbance"))
 def _rollout_jit(cfg, controller, params, gains, x0, key, sensor, disturbance):
     return _simulate(cfg, controller, params, gains, x0, key, sensor, disturbance)
 

@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import programs
 from .dynamics import motor_gains, pivot_inertia, vector_field
 from .params import PlantParams
 
@@ -110,7 +111,7 @@ def linearize(p: PlantParams, at="upright", input: str = "voltage") -> LinearMod
     )
 
 
-@functools.partial(jax.jit, static_argnames=("input",))
+@functools.partial(programs.jit, static_argnames=("input",))
 def _jacobians(p, x, input):
     """``(df/dx, df/du)`` at ``(x, u = 0)``: one compiled call (op-by-op jacfwd costs seconds)."""
 

@@ -41,6 +41,7 @@ import os
 import re
 import sys
 import threading
+import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
@@ -121,57 +122,6 @@ BLOCK = 4096  # most samples a device simulates at once (a block's working set s
 _COMPILED: dict = {}
 _BLOBS: dict = {}  # per program of _COMPILED: its executable as bytes (ripjax.programs.to_bytes), loaded for other devices
 _SIZES: dict = {}  # the per-device sizes compiled for each program family (all but the batch size)
-_HITS = threading.local()  # per thread: persistent-cache hits (n), the last cache key asked for (key)
-
-
-def _count_cache_hit(event, **kwargs):
-    if event == "/jax/compilation_cache/cache_hits":
-        _HITS.n = getattr(_HITS, "n", 0) + 1
-
-
-jax.monitoring.register_event_listener(_count_cache_hit)
-
-
-def _record_cache_keys():
-    """Record, per thread, the persistent-cache key of each compilation (``_HITS.key``).
-
-    JAX's cache read (``jax._src.compiler._cache_read``) is wrapped to note the key it is
-    asked for; :class:`DeviceMap` reads that entry's bytes to load the first device's
-    program for the other devices (:func:`_cached_bytes`), since the cache keys an entry
-    by its device assignment and the other devices would otherwise miss and compile again.
-    Internals of JAX: where they are not there, nothing is wrapped, no key is known, and
-    each device compiles (or loads its own entry) as before.
-    """
-    try:
-        from jax._src import compiler
-    except ImportError:
-        return
-    read = getattr(compiler, "_cache_read", None)
-    if read is None or getattr(read, "_ripjax_keys", False):
-        return
-
-    def _cache_read(module_name, cache_key, *args, **kwargs):
-        _HITS.key = cache_key
-        return read(module_name, cache_key, *args, **kwargs)
-
-    _cache_read._ripjax_keys = True
-    compiler._cache_read = _cache_read
-
-
-_record_cache_keys()
-
-
-def _compile(lowered, opts):
-    """``(executable, fresh, key)``: ``lowered`` compiled; whether XLA compiled it
-    (``False``: loaded from JAX's persistent compilation cache; JAX records a cache hit in
-    the thread that compiles); and the persistent-cache key it was looked up under
-    (``None`` where the cache is off)."""
-    before = getattr(_HITS, "n", 0)
-    _HITS.key = None
-    c = lowered.compile(compiler_options=opts)
-    return c, getattr(_HITS, "n", 0) == before, _HITS.key
-
-
 _POOL: list = []
 
 
@@ -215,25 +165,12 @@ def _pool(n: int) -> ThreadPoolExecutor:
     return _POOL[0]
 
 
-def _cached_bytes(key, backend):
-    """The serialized executable that JAX's persistent compilation cache holds under
-    ``key`` (``None``: no cache, no entry, or JAX internals that moved)."""
-    try:
-        from jax._src import compilation_cache as cc
-
-        cache = None if key is None else cc._get_cache(backend)
-        raw = None if cache is None else cache.get(key)
-        return None if raw is None else cc.extract_executable_and_time(cc.decompress_executable(raw))[0]
-    except Exception:
-        return None
-
-
-def _retarget(compiled, device, exe: bytes | None = None):
+def _retarget(compiled, device, exe: bytes | None = None, options: dict | None = None):
     """``compiled`` (a one-device executable) loaded for ``device`` without compiling again,
     or ``None`` where that is not possible. ``exe``: the serialized XLA executable to load
     (default: ``compiled``'s own serialization, which holds its kernels only where
     ``compiled`` was compiled in this process: pass the persistent cache's bytes,
-    :func:`_cached_bytes`, for one that was loaded from there).
+    :func:`ripjax.programs.cached_bytes`, for one that was loaded from there).
 
     An XLA CPU executable is bound to the device it was compiled for, and compiling the
     same program again for each device costs the full compilation each time (seconds).
@@ -243,7 +180,7 @@ def _retarget(compiled, device, exe: bytes | None = None):
     on every device (:func:`ripjax.programs.to_bytes` and :func:`~ripjax.programs.from_bytes`,
     on JAX internals: any failure returns ``None`` and the caller compiles for ``device``).
     """
-    blob = programs.to_bytes(compiled, exe)
+    blob = programs.to_bytes(compiled, exe, options)
     return None if blob is None else _load(blob, device)
 
 
@@ -332,14 +269,17 @@ class DeviceMap:
 
             def compile_all(todo):  # lowered here, compiled concurrently in the device threads (XLA compiles without the GIL)
                 low = [lower(*t) for t in todo]
-                out = list(_pool(len(low)).map(lambda lo: _compile(lo, opts), low))
-                for (d, _, _), (c, _, _) in zip(todo, out):
+                out = list(_pool(len(low)).map(lambda lo: programs.compile_program(lo, opts), low))
+                for (d, _, _), (c, _) in zip(todo, out):
                     _COMPILED[(ck, d)] = c
                 return out
 
             def load_all(todo, blob):  # the same binary for each device, loaded concurrently (~0.3 s each on CPU,
                 # without the GIL): neither lowered nor compiled again; the devices it could not be loaded for
+                t0 = time.perf_counter()
                 loaded = list(_pool(len(todo)).map(lambda t: _load(blob, t[0]), todo)) if blob and todo else [None] * len(todo)
+                if blob and todo:  # what a command reports as compilation time includes this (a load, like the cache's)
+                    jax.monitoring.record_event_duration_secs(programs.LOAD_EVENT, time.perf_counter() - t0)
                 for (d, _, _), c in zip(todo, loaded):
                     if c is not None:
                         _COMPILED[(ck, d)] = c
@@ -351,12 +291,7 @@ class DeviceMap:
                 blob = programs.load(stored)
             left = load_all(todo, blob)
             if left and not any((ck, d) in _COMPILED for d in devs):  # not stored (or an entry that does not load)
-                c, fresh, cache_key = compile_all(left[:1])[0]
-                # an executable loaded from JAX's persistent cache serializes without its kernels
-                # (measured: it loads, then fails at its first call with "NOT_FOUND: Function ...
-                # not found"): its bytes are that cache entry's
-                exe = None if fresh else _cached_bytes(cache_key, left[0][0].client)
-                blob = programs.to_bytes(c, exe) if fresh or exe is not None else None
+                blob = compile_all(left[:1])[0][1]
                 programs.save(stored, blob)
                 left = load_all(left[1:], blob)
             if blob is not None:

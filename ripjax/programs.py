@@ -44,23 +44,28 @@ import dataclasses
 import enum
 import functools
 import hashlib
+import inspect
 import io
 import logging
 import os
 import pickle
 import sys
+import threading
 import types
+import weakref
 from importlib import metadata, util
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["PACKAGES", "Unstable", "stable", "digest", "store_dir", "to_bytes", "from_bytes", "load", "save"]
+__all__ = ["LOAD_EVENT", "PACKAGES", "Unstable", "stable", "digest", "store_dir", "to_bytes", "from_bytes", "load", "save",
+           "compile_program", "cached_bytes", "jit", "StoredJit", "clear"]
 
+LOAD_EVENT = "/ripjax/programs/load_duration"  # a jax.monitoring duration event: seconds spent loading stored programs
 PACKAGES = ("ripjax", "tuning")  # whose source the key covers: functions and classes from these only
 _EXTERNAL = ("jax", "jaxlib", "numpy", "optax", "scipy")  # their versions are in the key
 _FOLDER = "ripjax-programs"
-_FORMAT = 1  # bump when an entry's layout changes
+_FORMAT = 2  # bump when an entry's layout changes
 
 
 class Unstable(TypeError):
@@ -225,15 +230,17 @@ def store_dir() -> Path | None:
 # ---- executables to bytes and back ---------------------------------------------------------
 
 
-def to_bytes(compiled, exe: bytes | None = None) -> bytes | None:
+def to_bytes(compiled, exe: bytes | None = None, options: dict | None = None) -> bytes | None:
     """``compiled`` (a one-device :class:`jax.stages.Compiled`) as bytes for :func:`from_bytes`,
     or ``None`` where it cannot be serialized. ``exe``: the serialized XLA executable to put in
     (default: ``compiled``'s own, which holds its machine code only where ``compiled`` was
     compiled in this process: one loaded from JAX's persistent cache serializes without its
-    kernels, so pass that cache entry's bytes).
+    kernels, so pass that cache entry's bytes). ``options``: the ``compiler_options`` it was
+    compiled with, which the load needs too (an XLA CPU executable loaded with other options
+    runs other code: measured 20 % slower without ``xla_cpu_prefer_vector_width``).
 
     What ``jax.experimental.serialize_executable.serialize`` writes, with the input/output
-    trees pickled in."""
+    trees and the options pickled in."""
     try:
         import jax
 
@@ -244,7 +251,7 @@ def to_bytes(compiled, exe: bytes | None = None) -> bytes | None:
         with io.BytesIO() as f:
             _writer()(f, exe).dump((unloaded, args_info_flat, compiled._no_kwargs))
             payload = f.getvalue()
-        return pickle.dumps((payload, in_tree, compiled.out_tree), protocol=pickle.HIGHEST_PROTOCOL)
+        return pickle.dumps((payload, in_tree, compiled.out_tree, dict(options or {})), protocol=pickle.HIGHEST_PROTOCOL)
     except Exception:  # internals moved (another JAX version), a backend without serialization, an unpicklable tree
         return None
 
@@ -255,8 +262,8 @@ def from_bytes(blob: bytes, device):
     try:
         import jax
 
-        payload, in_tree, out_tree = pickle.loads(blob)
-        unloaded, args_info, no_kwargs = _reader()(io.BytesIO(payload), device).load()
+        payload, in_tree, out_tree, options = pickle.loads(blob)
+        unloaded, args_info, no_kwargs = _reader()(io.BytesIO(payload), device, options).load()
         out = jax.stages.Compiled(unloaded.load(), [], in_tree.unflatten(args_info), out_tree, no_kwargs=no_kwargs)
         if out._executable.xla_executable.local_devices() != [device]:
             return None
@@ -293,20 +300,182 @@ def _reader():
     from jax._src.lib import xla_client as xc
 
     class Reader(se._JaxPjrtUnpickler):
-        def __init__(self, file, device):
+        def __init__(self, file, device, options):
             super().__init__(file, device.client, [device])
-            self.device = device
+            self.device, self.options = device, options or None
 
         def persistent_load(self, pid):
             if pid[0] == "device":
                 return self.device
             if pid[0] == "exec":
                 opts = compiler.get_compile_options(1, 1, device_assignment=np.array([[self.device.id]]),
-                                                    backend=self.backend)  # fmt: skip
+                                                    env_options_overrides=self.options, backend=self.backend)  # fmt: skip
                 return self.backend.deserialize_executable(pid[1], xc.DeviceList((self.device,)), opts)
             return super().persistent_load(pid)
 
     return Reader
+
+
+# ---- compiling, and JAX's persistent cache's bytes ----------------------------------------
+
+_HITS = threading.local()  # per thread: persistent-cache hits (n), the last cache key asked for (key)
+_INSTALLED: list = []
+
+
+def _count_cache_hit(event, **kwargs):
+    if event == "/jax/compilation_cache/cache_hits":
+        _HITS.n = getattr(_HITS, "n", 0) + 1
+
+
+def _install() -> None:
+    """Count JAX's persistent-cache hits per thread and record the key of each lookup
+    (``_HITS.key``): JAX's cache read (``jax._src.compiler._cache_read``) is wrapped to note
+    the key it is asked for. Internals of JAX: where they are not there, nothing is
+    wrapped, no key is known, and a program loaded from that cache is not stored here."""
+    if _INSTALLED:
+        return
+    _INSTALLED.append(True)
+    import jax
+
+    jax.monitoring.register_event_listener(_count_cache_hit)
+    try:
+        from jax._src import compiler
+    except ImportError:
+        return
+    read = getattr(compiler, "_cache_read", None)
+    if read is None or getattr(read, "_ripjax_keys", False):
+        return
+
+    def _cache_read(module_name, cache_key, *args, **kwargs):
+        _HITS.key = cache_key
+        return read(module_name, cache_key, *args, **kwargs)
+
+    _cache_read._ripjax_keys = True
+    compiler._cache_read = _cache_read
+
+
+def cached_bytes(key, backend) -> bytes | None:
+    """The serialized executable that JAX's persistent compilation cache holds under
+    ``key`` (``None``: no cache, no entry, or JAX internals that moved)."""
+    try:
+        from jax._src import compilation_cache as cc
+
+        cache = None if key is None else cc._get_cache(backend)
+        raw = None if cache is None else cache.get(key)
+        return None if raw is None else cc.extract_executable_and_time(cc.decompress_executable(raw))[0]
+    except Exception:
+        return None
+
+
+def compile_program(lowered, options: dict | None = None):
+    """``(executable, blob)``: ``lowered`` compiled with ``options`` (``compiler_options``),
+    and the executable as bytes for :func:`from_bytes` (``None`` where it cannot be
+    serialized). Where JAX's persistent cache held the program (a hit, recorded in the
+    thread that compiles), the bytes are that cache entry's: an executable loaded from
+    there serializes without its kernels (measured: it loads, then fails at its first call
+    with "NOT_FOUND: Function ... not found")."""
+    _install()
+    before = getattr(_HITS, "n", 0)
+    _HITS.key = None
+    c = lowered.compile(compiler_options=options)
+    fresh, key = getattr(_HITS, "n", 0) == before, _HITS.key
+    device = c._executable.xla_executable.local_devices()[0] if not fresh else None
+    exe = None if fresh else cached_bytes(key, device.client)
+    return c, (to_bytes(c, exe, options) if fresh or exe is not None else None)
+
+
+# ---- jax.jit with the store ----------------------------------------------------------------
+
+_JITS: weakref.WeakSet = weakref.WeakSet()
+_PER_FUNCTION = 32  # compiled signatures kept per function in a process
+
+
+class StoredJit:
+    """:func:`jax.jit` of ``fun`` whose programs go through the store (:func:`jit`)."""
+
+    def __init__(self, fun, static_argnames=()):
+        import jax
+
+        static = (static_argnames,) if isinstance(static_argnames, str) else tuple(static_argnames)
+        params = list(inspect.signature(fun).parameters.values())
+        if any(p.kind is not inspect.Parameter.POSITIONAL_OR_KEYWORD for p in params) or not set(static) <= {
+                p.name for p in params}:  # fmt: skip
+            raise TypeError(f"programs.jit: {fun.__qualname__} needs plain parameters and static names among them")
+        self.fun, self.static, self.signature = fun, static, inspect.signature(fun)
+        self.dynamic = tuple(p.name for p in params if p.name not in static)
+        self.jitted = jax.jit(fun, static_argnames=static)
+        self.lower = self.jitted.lower
+        self._compiled: dict = {}
+        functools.update_wrapper(self, fun)
+        _JITS.add(self)
+
+    def _cache_size(self) -> int:
+        """Programs this function holds in the process (its own and ``jax.jit``'s)."""
+        return len(self._compiled) + self.jitted._cache_size()
+
+    def __call__(self, *args, **kwargs):
+        import jax
+
+        if store_dir() is None or jax.config.jax_default_device is not None:
+            return self.jitted(*args, **kwargs)
+        bound = self.signature.bind(*args, **kwargs)
+        bound.apply_defaults()
+        a = bound.arguments
+        dyn = tuple(a[n] for n in self.dynamic)
+        leaves, tree = jax.tree_util.tree_flatten(dyn)
+        dev = jax.devices()[0]
+        try:
+            if any(isinstance(v, jax.core.Tracer) or (isinstance(v, jax.Array) and v.sharding.device_set != {dev})
+                   for v in leaves):  # fmt: skip
+                return self.jitted(*args, **kwargs)  # inside a trace, or arrays placed elsewhere: jax.jit's own way
+            k = (tuple(a[n] for n in self.static), tree, tuple(jax.typeof(v) for v in leaves))
+            c = self._compiled.get(k)
+        except TypeError:  # an unhashable static value, a leaf JAX has no type for: jax.jit reports it
+            return self.jitted(*args, **kwargs)
+        if c is None:
+            c = self._program(k, [a[n] for n in self.signature.parameters], dev)
+            if len(self._compiled) >= _PER_FUNCTION:
+                self._compiled.pop(next(iter(self._compiled)))
+            self._compiled[k] = c
+        return c(*dyn)
+
+    def _program(self, k, positional, dev):
+        import jax
+        import time
+
+        statics, tree, avals = k
+        key = digest(("jit", self.fun, tuple(zip(self.static, statics)), str(tree), tuple(str(v) for v in avals)), dev)
+        blob = load(key)
+        if blob is not None:
+            t0 = time.perf_counter()
+            c = from_bytes(blob, dev)
+            if c is not None:
+                jax.monitoring.record_event_duration_secs(LOAD_EVENT, time.perf_counter() - t0)
+                return c
+        c, blob = compile_program(self.jitted.lower(*positional))
+        save(key, blob)
+        return c
+
+
+def jit(fun=None, *, static_argnames=()):
+    """:func:`jax.jit` (``static_argnames`` only) whose compiled programs are kept in the
+    store: a later process loads a program instead of tracing, lowering and compiling it.
+
+    Called with concrete arguments on the default device, the program for their tree,
+    shapes, dtypes and static values is looked up in the process, then in the store (under
+    :func:`digest`), and only then traced and compiled (and stored). Inside a trace, with
+    arrays placed on another device, under ``jax.default_device``, with the store off, or
+    where the function has no canonical form, it is ``jax.jit`` itself. The same results
+    bitwise: a stored program is the binary the first process compiled."""
+    if fun is None:
+        return functools.partial(jit, static_argnames=static_argnames)
+    return StoredJit(fun, static_argnames)
+
+
+def clear() -> None:
+    """Drop the programs every :func:`jit` function holds in this process (not the store)."""
+    for j in list(_JITS):
+        j._compiled.clear()
 
 
 # ---- the store -----------------------------------------------------------------------------

@@ -55,8 +55,9 @@ except (OSError, AttributeError):  # not glibc
 @pytest.fixture(autouse=True, scope="module")
 def _free_executables_after_each_module():
     yield
-    from ripjax import parallel
+    from ripjax import parallel, programs
 
+    programs.clear()  # the stored-jit functions' executables, like the device runner's, outlive jax.clear_caches()
     for d in (parallel._COMPILED, parallel._BLOBS, parallel._SIZES):  # the device runner's executables outlive jax.clear_caches()
         d.clear()
     jax.clear_caches()

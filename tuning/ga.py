@@ -58,6 +58,8 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ripjax import programs
+
 __all__ = ["GAConfig", "GAError", "GAState", "init", "ask", "tell", "record", "step", "run", "reflect", "SELECTIONS", "CROSSOVERS"]
 
 SELECTIONS = ("stochastic_uniform", "tournament")
@@ -159,7 +161,7 @@ def reflect(z):
     return jnp.where(r > 1.0, 2.0 - r, r)
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2))
+@functools.partial(programs.jit, static_argnames=("pop_size", "dim"))
 def _draw(key, pop_size: int, dim: int):
     """``(key, population)``: the key carried on and a uniform population (one program;
     op by op, the split, unstack and draw are a program each at every start)."""
@@ -167,7 +169,7 @@ def _draw(key, pop_size: int, dim: int):
     return key, jax.random.uniform(k0, (pop_size, dim), jnp.float64)
 
 
-@jax.jit
+@programs.jit
 def _split_key(key):
     return jax.random.split(key)[0]
 

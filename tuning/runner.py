@@ -52,6 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ripjax import programs
 from ripjax.closed_loop import config_to_toml
 
 from . import cmaes as cma_mod
@@ -174,11 +175,12 @@ def _records(recs: list[dict]) -> dict:
 
 # The methods' host-side steps, jitted once per process with the settings static: runs of
 # the same settings and shapes (seeds, resumes, other problems) reuse the compiled programs.
-_GA_ASK = jax.jit(ga_mod.ask, static_argnums=1)
-_GA_TELL = jax.jit(lambda s, c, f, k: (lambda n: (n, ga_mod.record(n)))(ga_mod.tell(s, c, f, k)))
-_GA_RECORD = jax.jit(ga_mod.record)  # one program, not a dozen op-by-op ones at every start
-_CMA_ASK = jax.jit(cma_mod.ask, static_argnums=1)
-_CMA_TELL = jax.jit(cma_mod.tell, static_argnums=1)
+# one program each (stored: a warm start loads them, ripjax.programs), not a dozen op-by-op ones
+_GA_ASK = programs.jit(ga_mod.ask, static_argnames="cfg")
+_GA_TELL = programs.jit(lambda s, c, f, k: (lambda n: (n, ga_mod.record(n)))(ga_mod.tell(s, c, f, k)))
+_GA_RECORD = programs.jit(ga_mod.record)
+_CMA_ASK = programs.jit(cma_mod.ask, static_argnames="cfg")
+_CMA_TELL = programs.jit(cma_mod.tell, static_argnames="cfg")
 
 
 def _ga(problem: Problem, cfg: ga_mod.GAConfig, key, z0) -> Method:
@@ -293,13 +295,14 @@ _COMPILE: list = []
 
 
 def _compile_seconds() -> float:
-    """Seconds JAX has spent tracing, lowering and compiling in this process (so far)."""
+    """Seconds JAX has spent tracing, lowering and compiling in this process (so far), and
+    loading programs from the program store (:mod:`ripjax.programs`)."""
     if not _COMPILE:
         _COMPILE.append(0.0)
 
         def listen(event, secs, **kw):
             if event in ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
-                         "/jax/core/compile/backend_compile_duration"):  # fmt: skip
+                         "/jax/core/compile/backend_compile_duration", programs.LOAD_EVENT):  # fmt: skip
                 _COMPILE[0] += secs
 
         jax.monitoring.register_event_duration_secs_listener(listen)

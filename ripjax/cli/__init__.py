@@ -99,8 +99,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         install_interrupt_handling()
     rc = run_reporting_errors(parse_and_run, argv)
-    if argv is None:  # the command itself, not a test calling main()
-        _leave(rc)
+    if argv is None and sys.getprofile() is None:  # the command itself (not a test calling main(), nor under a
+        _leave(rc)  # profiler such as python -m cProfile, which writes its output after main returns)
     return rc
 
 
