@@ -149,17 +149,17 @@ def test_a_second_process_loads_the_program_without_tracing_it(tmp_path):
     JAX's cache, which is a "compilation" too), and its results are bitwise the first's. A corrupt entry is traced again and rewritten."""
     cache = tmp_path / "cache"
     first = _run(cache)
-    entries = sorted((cache / "ripjax-programs").glob("*.pkl"))
-    assert first["traces"] == 1 and first["compiles"] >= 1 and len(entries) == 1
+    entries = {p: p.read_bytes() for p in (cache / "ripjax-programs").glob("*.pkl")}
+    assert first["traces"] == 1 and first["compiles"] >= 1 and entries  # (the design's Jacobians are stored too)
     second = _run(cache)
     assert (second["traces"], second["compiles"]) == (0, 0), second
     assert second["devices"] == first["devices"] == ["cpu:0", "cpu:1"]
     assert second["out"] == first["out"]
-    good = entries[0].read_bytes()
-    entries[0].write_bytes(good[: len(good) // 2])  # truncated
+    for p, good in entries.items():
+        p.write_bytes(good[: len(good) // 2])  # truncated
     third = _run(cache)
     assert third["traces"] == 1 and third["out"] == first["out"]
-    assert len(entries[0].read_bytes()) > len(good) // 2  # written again, whole
+    assert all(programs.from_bytes(p.read_bytes(), jax.local_devices()[0]) is not None for p in entries)  # rewritten whole
 
 
 def test_a_loaded_program_is_the_same_binary_as_a_traced_one(store):
