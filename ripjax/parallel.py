@@ -219,10 +219,13 @@ class DeviceMap:
     [0, per_device)`` in ``lax.map`` blocks. Every device runs **the same single-device
     program**: compiled once, for the first device, and loaded for each other device from
     its serialized executable (an XLA CPU executable runs only on the device it was compiled
-    for; :func:`_retarget`: milliseconds instead of a compilation per device; from the
-    persistent compilation cache's bytes where the first device's program was loaded from
-    there, since such an executable serializes without its kernels), and called from one host
-    thread per device. It is deliberately not an SPMD program (``shard_map``, ``jit`` with a
+    for; loading it takes a fraction of a second instead of a compilation per device, and
+    the devices load concurrently), and called from one host thread per device. The
+    executable's bytes go to the program store (:mod:`ripjax.programs`) under a key of what
+    the program is built from, so that another process loads it without tracing it (a warm
+    command's largest cost before); that needs ``fn`` and ``key`` to have a canonical form
+    (:func:`ripjax.programs.stable`: functions, closures and values of ripjax), else the
+    program is traced, and only its compilation is cached (JAX's persistent cache). It is deliberately not an SPMD program (``shard_map``, ``jit`` with a
     ``NamedSharding``, ``pmap``): XLA compiles a multi-device module through another
     pipeline than a one-device module, and the two round differently (measured: 1-ulp
     differences in float64 integrals and, through the encoders' quantization, up to 0.2 %
@@ -235,7 +238,7 @@ class DeviceMap:
 
     ``example``: a batch of the shapes that :meth:`start` will get (compiles now, cached
     in the process under ``key``, default ``fn``: pass a hashable description where ``fn``
-    is a fresh closure); ``shared``: unbatched inputs, put on every device once.
+    is a fresh closure; the store's key holds both); ``shared``: unbatched inputs, put on every device once.
     ``vector_width``: preferred SIMD width in bits of CPU code (``None``: XLA's default).
     """
 
