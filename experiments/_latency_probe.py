@@ -93,13 +93,14 @@ def main() -> int:
         with open(out_path, "w") as f:
             json.dump(rec, f)
 
-    leave = cli._leave
+    leave = getattr(cli, "_leave", None)  # (an older tree, --baseline, has none)
 
     def write_then_leave(rc):  # the command's own end (it leaves without the interpreter's teardown)
         write(rc)
         leave(rc)
 
-    cli._leave = write_then_leave
+    if leave is not None:
+        cli._leave = write_then_leave
     sys.argv = ["ripjax", *argv]
     try:
         rc = cli.main()

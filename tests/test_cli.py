@@ -141,3 +141,29 @@ def test_an_error_after_ctrl_c_is_the_interrupt(capsys, monkeypatch):
     monkeypatch.setattr(_common, "_INTERRUPTED", [False])
     with pytest.raises(RuntimeError, match="wrapped_iota"):
         _common.run_reporting_errors(boom, None)
+
+
+def test_the_command_leaves_only_once_its_outputs_are_whole(tmp_path):
+    """``ripjax`` itself ends with ``os._exit`` after the exit handlers (no interpreter
+    teardown): its JSON line, its ``.npz`` and its Rerun recording (flushed by rerun's own
+    exit handler) are complete, and a user's mistake still exits 2 with one line."""
+    import os
+    import subprocess
+    import sys
+
+    from ripjax.viz.recording import read_recording
+
+    env = {**os.environ, "RIPJAX_CACHE_DIR": "off"}
+    cmd = [sys.executable, "-m", "ripjax.cli", "simulate", "--controller", "lqr", "--preset", "rotpen",
+           "--x0", "0,0,0.1,0", "--duration", "0.4", "--out", str(tmp_path / "run.npz"), "--rerun", str(tmp_path / "run.rrd"),
+           "--json"]  # fmt: skip
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    with np.load(tmp_path / "run.npz") as z:
+        n = len(z["t"])
+    assert n >= 0.4 / 2e-3 and np.isfinite(out["metrics"]["iae_alpha"])
+    rec = read_recording(tmp_path / "run.rrd")
+    assert max(len(v["timelines"].get("time", ())) for v in rec.values() if "timelines" in v) == n
+    bad = subprocess.run(cmd[:4] + ["--dt", "-1e-3"], env=env, capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr

@@ -409,3 +409,23 @@ def test_plot_job_writes_the_plot_whole_or_not_at_all(swept, tmp_path):
     job = PlotJob(summary, tmp_path / "c.png")
     job.cancel()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.json", "s.png", "summary.json"]
+
+
+def test_a_plot_job_started_before_the_summary_draws_it_when_handed(swept, tmp_path):
+    """``ripjax sweep`` starts the plot's child with the sweep (it imports matplotlib
+    meanwhile) and hands it the summary later: the PNG is then the same as a job started
+    with the summary; a job never handed one cannot be waited for, and cancelling it
+    leaves nothing."""
+    from ripjax.sweep.plot import PlotJob
+
+    res, _, _ = swept
+    summary = tmp_path / "summary.json"
+    summary.write_text(json.dumps(res))
+    early = PlotJob(None, tmp_path / "early.png")
+    with pytest.raises(RuntimeError, match="no summary was handed"):
+        early.wait()
+    early.draw(summary)
+    assert early.wait().read_bytes() == PlotJob(summary, tmp_path / "now.png").wait().read_bytes()
+    idle = PlotJob(None, tmp_path / "never.png")
+    idle.cancel()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["early.png", "now.png", "summary.json"]
