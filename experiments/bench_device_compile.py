@@ -53,17 +53,17 @@ def main(argv=None) -> int:
     def one(x, gains):
         return simulate(cfg, cl.controller, p, gains, x).metrics
 
-    keep = parallel._retarget
+    keep = parallel._load  # how the device runner loads the first device's executable for the others
     times = {"retarget": [], "per_device": []}
     results = {}
     for r in range(args.repeats):
         for way in times:
-            parallel._retarget = keep if way == "retarget" else (lambda compiled, device: None)
+            parallel._load = keep if way == "retarget" else (lambda blob, device: None)
             t = time.perf_counter()
             m = parallel.DeviceMap(one, x0, cl.gains, key=("bench_device_compile", way, r))
             times[way].append(time.perf_counter() - t)
             results[way] = m.start(x0).result()
-    parallel._retarget = keep
+    parallel._load = keep
     same = all(np.array_equal(u, v, equal_nan=True) for u, v in
                zip(jax.tree_util.tree_leaves(results["retarget"]), jax.tree_util.tree_leaves(results["per_device"])))  # fmt: skip
     med = {k: float(np.median(v)) for k, v in times.items()}

@@ -267,7 +267,7 @@ def thesis_state_space(p: dict[str, float]):
         B=[0;Ku*a/(a*b-c);0;Ku*e/(a*b-c)];
     """
     k = thesis_coefficients(p)
-    a, b, d, e, f, D = k["a"], k["b"], k["d"], k["e"], k["f"], k["det"]
+    a, d, e, f, D = k["a"], k["d"], k["e"], k["f"], k["det"]
     b1, b2, Kth, Ku = p["b1"], p["b2"], p["Kth"], p["Ku"]
     A = np.array(
         [

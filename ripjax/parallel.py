@@ -40,7 +40,6 @@ from __future__ import annotations
 import os
 import re
 import sys
-import threading
 import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor

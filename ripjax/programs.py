@@ -34,7 +34,10 @@ written again). Loading an entry runs an XLA executable, as JAX's own cache does
 folder must be trusted like that cache.
 
 A loaded program is the **same binary** the first process compiled, so its results are
-bitwise those of a traced one (tests). Standard library and NumPy at import; JAX inside
+bitwise those of a traced one (tests). Like ``jax.jit``'s own cache within a process, the
+key does not see a module's function replaced at run time (a test's monkeypatch of a
+ripjax internal): turn the store off for that (``RIPJAX_CACHE_DIR=off``, or no
+``jax_compilation_cache_dir``). Standard library and NumPy at import; JAX inside
 the functions.
 """
 
