@@ -239,8 +239,8 @@ def to_bytes(compiled, exe: bytes | None = None, options: dict | None = None) ->
     (default: ``compiled``'s own, which holds its machine code only where ``compiled`` was
     compiled in this process: one loaded from JAX's persistent cache serializes without its
     kernels, so pass that cache entry's bytes). ``options``: the ``compiler_options`` it was
-    compiled with, which the load needs too (an XLA CPU executable loaded with other options
-    runs other code: measured 20 % slower without ``xla_cpu_prefer_vector_width``).
+    compiled with, which the load is given too (as JAX's persistent cache gives the
+    compilation's options to a load).
 
     What ``jax.experimental.serialize_executable.serialize`` writes, with the input/output
     trees and the options pickled in."""
