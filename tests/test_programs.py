@@ -182,3 +182,25 @@ def test_a_loaded_program_is_the_same_binary_as_a_traced_one(store):
     for u, v in zip(jax.tree_util.tree_leaves(traced), jax.tree_util.tree_leaves(again)):
         np.testing.assert_array_equal(u, v)
     assert len(list(store.glob("*.pkl"))) == 1
+
+
+def test_a_stored_jit_gives_jax_jits_bits_and_inlines_inside_a_trace(store):
+    """``programs.jit`` (here the linearization's Jacobians): the stored program's result
+    is bitwise ``jax.jit``'s; the program is written once and found again after the
+    process's own copies are dropped; inside another trace the function is inlined."""
+    from ripjax.linear import _jacobians
+
+    p = ripjax.preset("qube2")
+    x = jnp.asarray([0.1, 0.0, np.pi - 0.2, 0.3])
+    ref = _jacobians.jitted(p, x, "voltage")
+    got = _jacobians(p, x, "voltage")
+    for u, v in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)):
+        np.testing.assert_array_equal(u, v)
+    (entry,) = store.glob("*.pkl")
+    programs.clear()
+    assert _jacobians._compiled == {}
+    again = _jacobians(p, x, "voltage")
+    assert list(store.glob("*.pkl")) == [entry] and len(_jacobians._compiled) == 1
+    np.testing.assert_array_equal(again[0], ref[0])
+    inlined = jax.jit(lambda y: _jacobians(p, y, "voltage")[1])(x)
+    np.testing.assert_allclose(inlined, ref[1], rtol=1e-14)
