@@ -146,7 +146,7 @@ def _run(cache: Path):
 def test_a_second_process_loads_the_program_without_tracing_it(tmp_path):
     """The first process traces, compiles and stores the rollout program (one entry); the
     second loads it on both devices without tracing or compiling it (not even a load from
-    JAX's cache, which is a "compilation" too), and its results are bitwise the first's. A corrupt entry is traced again and rewritten."""
+    JAX's cache, which is a "compilation" too), and its results are bitwise the first's."""
     cache = tmp_path / "cache"
     first = _run(cache)
     entries = {p: p.read_bytes() for p in (cache / "ripjax-programs").glob("*.pkl")}
@@ -155,16 +155,11 @@ def test_a_second_process_loads_the_program_without_tracing_it(tmp_path):
     assert (second["traces"], second["compiles"]) == (0, 0), second
     assert second["devices"] == first["devices"] == ["cpu:0", "cpu:1"]
     assert second["out"] == first["out"]
-    for p, good in entries.items():
-        p.write_bytes(good[: len(good) // 2])  # truncated
-    third = _run(cache)
-    assert third["traces"] == 1 and third["out"] == first["out"]
-    assert all(programs.from_bytes(p.read_bytes(), jax.local_devices()[0]) is not None for p in entries)  # rewritten whole
 
 
 def test_a_loaded_program_is_the_same_binary_as_a_traced_one(store):
     """In one process: the store's bytes loaded for a device run bitwise like the program
-    compiled from the trace."""
+    compiled from the trace; a truncated entry is traced again and rewritten whole."""
     from ripjax import parallel
 
     p = ripjax.preset("qube2")
@@ -181,7 +176,16 @@ def test_a_loaded_program_is_the_same_binary_as_a_traced_one(store):
     again = parallel.Pending([parallel._pool(1).submit(loaded, m._split(batched)[0], m.shared[0])], m.b).result()
     for u, v in zip(jax.tree_util.tree_leaves(traced), jax.tree_util.tree_leaves(again)):
         np.testing.assert_array_equal(u, v)
-    assert len(list(store.glob("*.pkl"))) == 1
+    (entry,) = store.glob("*.pkl")
+    # a truncated entry (a crash of another process, a full disk) is traced again and rewritten whole
+    entry.write_bytes(blob[: len(blob) // 2])
+    assert programs.from_bytes(entry.read_bytes(), dev[0]) is None
+    for d in (parallel._COMPILED, parallel._BLOBS, parallel._SIZES):
+        d.clear()
+    m2, _ = parallel._rollout_map(p, cl.controller, cl.gains, x0, cfg, None, None, None, None, dev, 512, 4096)
+    for u, v in zip(jax.tree_util.tree_leaves(traced), jax.tree_util.tree_leaves(m2.start(batched).result())):
+        np.testing.assert_array_equal(u, v)
+    assert programs.from_bytes(entry.read_bytes(), dev[0]) is not None
 
 
 def test_a_stored_jit_gives_jax_jits_bits_and_inlines_inside_a_trace(store):
