@@ -164,27 +164,16 @@ def _pool(n: int) -> ThreadPoolExecutor:
     return _POOL[0]
 
 
-def _retarget(compiled, device, exe: bytes | None = None, options: dict | None = None):
-    """``compiled`` (a one-device executable) loaded for ``device`` without compiling again,
-    or ``None`` where that is not possible. ``exe``: the serialized XLA executable to load
-    (default: ``compiled``'s own serialization, which holds its kernels only where
-    ``compiled`` was compiled in this process: pass the persistent cache's bytes,
-    :func:`ripjax.programs.cached_bytes`, for one that was loaded from there).
+def _load(blob: bytes, device):
+    """The program of ``blob`` (:func:`ripjax.programs.to_bytes`) loaded for ``device``, or ``None``.
 
     An XLA CPU executable is bound to the device it was compiled for, and compiling the
     same program again for each device costs the full compilation each time (seconds).
-    The machine code does not depend on the device, so the executable is serialized and
-    loaded back with ``device`` in its device assignment (what JAX's persistent cache does
-    when it loads an entry; milliseconds): the same binary, hence bitwise the same results
-    on every device (:func:`ripjax.programs.to_bytes` and :func:`~ripjax.programs.from_bytes`,
-    on JAX internals: any failure returns ``None`` and the caller compiles for ``device``).
-    """
-    blob = programs.to_bytes(compiled, exe, options)
-    return None if blob is None else _load(blob, device)
-
-
-def _load(blob: bytes, device):
-    """The program of ``blob`` (:func:`ripjax.programs.to_bytes`) loaded for ``device``, or ``None``."""
+    The machine code does not depend on the device, so the executable's bytes are loaded
+    with ``device`` in its device assignment (what JAX's persistent cache does when it
+    loads an entry): the same binary, hence bitwise the same results on every device.
+    Uses JAX internals (:mod:`ripjax.programs`): any failure returns ``None`` and the
+    caller compiles for ``device``."""
     return programs.from_bytes(blob, device)
 
 

@@ -132,7 +132,7 @@ def test_sharded_matches_rollout_batch_on_n_devices(n, references):
         # every program runs on the device it is cached for; the other devices' are loaded, not compiled
         "from ripjax import parallel as P\n"
         "assert all(c._executable.xla_executable.local_devices() == [d] for (_, d), c in P._COMPILED.items())\n"
-        "assert P._retarget(next(iter(P._COMPILED.values())), jax.devices()[1]) is not None\n"
+        "assert P._load(next(iter(P._BLOBS.values())), jax.devices()[1]) is not None\n"
         "print('ok')\n"
     )
     r = _run_with_devices(n, code)
