@@ -40,7 +40,6 @@ from __future__ import annotations
 import os
 import re
 import sys
-import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
@@ -265,12 +264,9 @@ class DeviceMap:
                     _COMPILED[(ck, d)] = c
                 return out
 
-            def load_all(todo, blob):  # the same binary for each device, loaded concurrently (~0.3 s each on CPU,
-                # without the GIL): neither lowered nor compiled again; the devices it could not be loaded for
-                t0 = time.perf_counter()
+            def load_all(todo, blob):  # the same binary for each device, loaded concurrently in the device threads
+                # (~0.35 s each on CPU): neither lowered nor compiled again; the devices it could not be loaded for
                 loaded = list(_pool(len(todo)).map(lambda t: _load(blob, t[0]), todo)) if blob and todo else [None] * len(todo)
-                if blob and todo:  # what a command reports as compilation time includes this (a load, like the cache's)
-                    jax.monitoring.record_event_duration_secs(programs.LOAD_EVENT, time.perf_counter() - t0)
                 for (d, _, _), c in zip(todo, loaded):
                     if c is not None:
                         _COMPILED[(ck, d)] = c

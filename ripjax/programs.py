@@ -64,7 +64,7 @@ import numpy as np
 __all__ = ["LOAD_EVENT", "PACKAGES", "Unstable", "stable", "digest", "store_dir", "to_bytes", "from_bytes", "load", "save",
            "compile_program", "cached_bytes", "jit", "StoredJit", "clear"]
 
-LOAD_EVENT = "/ripjax/programs/load_duration"  # a jax.monitoring duration event: seconds spent loading stored programs
+LOAD_EVENT = "/ripjax/programs/load_duration"  # a jax.monitoring duration event: seconds of each from_bytes load
 PACKAGES = ("ripjax", "tuning")  # whose source the key covers: functions and classes from these only
 _EXTERNAL = ("jax", "jaxlib", "numpy", "optax", "scipy")  # their versions are in the key
 _FOLDER = "ripjax-programs"
@@ -261,15 +261,21 @@ def to_bytes(compiled, exe: bytes | None = None, options: dict | None = None) ->
 
 def from_bytes(blob: bytes, device):
     """The program of :func:`to_bytes`'s ``blob`` loaded for ``device`` (any device of the same
-    backend: the machine code does not depend on which), or ``None`` where that fails."""
+    backend: the machine code does not depend on which), or ``None`` where that fails.
+    A load is reported as :data:`LOAD_EVENT` (what a command reports as compilation time
+    includes it, as it includes a load from JAX's cache)."""
     try:
+        import time
+
         import jax
 
+        t0 = time.perf_counter()
         payload, in_tree, out_tree, options = pickle.loads(blob)
         unloaded, args_info, no_kwargs = _reader()(io.BytesIO(payload), device, options).load()
         out = jax.stages.Compiled(unloaded.load(), [], in_tree.unflatten(args_info), out_tree, no_kwargs=no_kwargs)
         if out._executable.xla_executable.local_devices() != [device]:
             return None
+        jax.monitoring.record_event_duration_secs(LOAD_EVENT, time.perf_counter() - t0)
         return out
     except Exception:
         return None
@@ -443,18 +449,12 @@ class StoredJit:
         return c(*dyn)
 
     def _program(self, k, positional, dev):
-        import jax
-        import time
-
         statics, tree, avals = k
         key = digest(("jit", self.fun, tuple(zip(self.static, statics)), str(tree), tuple(str(v) for v in avals)), dev)
         blob = load(key)
-        if blob is not None:
-            t0 = time.perf_counter()
-            c = from_bytes(blob, dev)
-            if c is not None:
-                jax.monitoring.record_event_duration_secs(LOAD_EVENT, time.perf_counter() - t0)
-                return c
+        c = None if blob is None else from_bytes(blob, dev)
+        if c is not None:
+            return c
         c, blob = compile_program(self.jitted.lower(*positional))
         save(key, blob)
         return c
