@@ -425,7 +425,9 @@ class StoredJit:
     def __call__(self, *args, **kwargs):
         import jax
 
-        if store_dir() is None or jax.config.jax_default_device is not None:
+        c = jax.config
+        if store_dir() is None or c.jax_default_device is not None or c.jax_disable_jit or c.jax_debug_nans \
+                or c.jax_debug_infs:  # jax.jit's own behaviour (op by op, NaN checks) wanted: jax.jit itself
             return self.jitted(*args, **kwargs)
         bound = self.signature.bind(*args, **kwargs)
         bound.apply_defaults()
@@ -467,8 +469,9 @@ def jit(fun=None, *, static_argnames=()):
     Called with concrete arguments on the default device, the program for their tree,
     shapes, dtypes and static values is looked up in the process, then in the store (under
     :func:`digest`), and only then traced and compiled (and stored). Inside a trace, with
-    arrays placed on another device, under ``jax.default_device``, with the store off, or
-    where the function has no canonical form, it is ``jax.jit`` itself. The same results
+    arrays placed on another device, under ``jax.default_device``, ``jax_disable_jit`` or
+    ``jax_debug_nans``/``jax_debug_infs``, with the store off, or where the function has no
+    canonical form, it is ``jax.jit`` itself. The same results
     bitwise: a stored program is the binary the first process compiled."""
     if fun is None:
         return functools.partial(jit, static_argnames=static_argnames)

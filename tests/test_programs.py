@@ -208,3 +208,20 @@ def test_a_stored_jit_gives_jax_jits_bits_and_inlines_inside_a_trace(store):
     np.testing.assert_array_equal(again[0], ref[0])
     inlined = jax.jit(lambda y: _jacobians(p, y, "voltage")[1])(x)
     np.testing.assert_allclose(inlined, ref[1], rtol=1e-14)
+
+
+def test_a_stored_jit_steps_aside_for_jaxs_debugging_modes(store):
+    """Under ``jax.disable_jit`` (op by op) or ``jax_debug_nans`` the function is ``jax.jit``
+    itself: no stored program is used or written."""
+    from ripjax.linear import _jacobians
+
+    p, x = ripjax.preset("qube2"), jnp.asarray([0.1, 0.0, np.pi - 0.2, 0.3])
+    programs.clear()
+    with jax.disable_jit():
+        _jacobians(p, x, "voltage")
+    jax.config.update("jax_debug_nans", True)
+    try:
+        _jacobians(p, x, "voltage")
+    finally:
+        jax.config.update("jax_debug_nans", False)
+    assert _jacobians._compiled == {} and not list(store.glob("*.pkl"))
