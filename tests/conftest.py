@@ -9,10 +9,16 @@ its memory. So:
   (measured on the idle 2-core machine: 15:13 serial, 8:35 with two workers). Each worker
   imports this file and so has its own cache folder below;
 - one JAX persistent compilation cache for the whole session, in a fresh temporary folder
-  (a run starts cold: nothing from an earlier run or from ``~/.cache`` is reused). The
-  command-line tests' subprocesses get it through ``JAX_COMPILATION_CACHE_DIR`` and
-  ``RIPJAX_CACHE_DIR`` (``ripjax tune``'s own cache), so a program compiled once is
-  loaded, not compiled again, by every other process and after every cache clearing;
+  (a run starts cold: nothing from an earlier run or from ``~/.cache`` is reused), made
+  by the process that imports this file first (pytest's controller, or a serial run) and
+  handed to the xdist workers through ``RIPJAX_TEST_CACHE``. The command-line tests'
+  subprocesses get it through ``JAX_COMPILATION_CACHE_DIR`` and ``RIPJAX_CACHE_DIR``
+  (``ripjax tune``'s own cache), so a program compiled once is loaded, not compiled again,
+  by every other process and after every cache clearing. The folder is part of JAX's key
+  (its compile options name paths inside it), so one folder per worker would share
+  nothing; with a size limit set, JAX reads and writes entries under a file lock
+  (``filelock``), so two processes never see each other's half-written entry. Measured
+  on the 2 cores: 11:17 with a folder per worker, 10:11 with one (2026-12-15);
 - ``jax.clear_caches()`` after every test module: the executables of a module are freed
   (another module that needs one loads it from the cache above), the device runner's
   (``ripjax.parallel``) with them, and the C heap's free
@@ -33,16 +39,22 @@ import pytest
 
 import ripjax
 
-_CACHE = tempfile.mkdtemp(prefix="ripjax-test-jax-cache-")
+_OWNER = "RIPJAX_TEST_CACHE" not in os.environ  # the controller (or a serial run), not an xdist worker
+if _OWNER:
+    os.environ["RIPJAX_TEST_CACHE"] = tempfile.mkdtemp(prefix="ripjax-test-jax-cache-")
+_CACHE = os.environ["RIPJAX_TEST_CACHE"]
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE  # subprocesses
 os.environ["RIPJAX_CACHE_DIR"] = _CACHE  # ripjax tune's enable_compilation_cache
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.2"
+os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"] = str(1 << 40)
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+jax.config.update("jax_compilation_cache_max_size", 1 << 40)
 
 
 def pytest_sessionfinish(session, exitstatus):
-    shutil.rmtree(_CACHE, ignore_errors=True)
+    if _OWNER:
+        shutil.rmtree(_CACHE, ignore_errors=True)
 
 
 try:

@@ -241,7 +241,10 @@ def test_bench_quick_mode_gains_match_python_control(tmp_path):
     res = bench.main(["--quick", "--n", "16", "--out", str(tmp_path)])
     saved = json.loads((tmp_path / "bench_riccati.json").read_text())
     assert saved["n"] == 16 and saved["all_ok"]
-    assert 0 < saved["riccati_s"] and 0 < saved["riccati_share"] < 1.5
+    # timings only have to be measured (finite, positive): the share of two ~ms calls on a
+    # busy machine is noise (it was 2.4 once), and speed is not a unit test's business
+    assert 0 < saved["riccati_s"] < float("inf") and 0 < saved["whole_s"] < float("inf")
+    assert saved["riccati_share"] == saved["riccati_s"] / saved["whole_s"]
     Ad, Bd, _, _, _ = bench.population(1)
     ch = res["check"]
     for q, r, k in zip(ch["Q"], ch["R"], ch["K"]):
