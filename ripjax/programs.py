@@ -14,8 +14,8 @@ The key (:func:`digest`) covers everything a trace can depend on:
 - the function, canonicalized by :func:`stable`: its code (bytecode, constants and names,
   nested code included), its closure's values and its defaults, recursively; plain values
   (numbers exactly, strings, arrays by dtype/shape/bytes), tuples, lists, dicts, frozen
-  dataclasses and named tuples by their fields, enums, functions, ``functools.partial``,
-  and objects that say what they are (``_stable_key()``). Anything else, and any function
+  dataclasses and named tuples by their fields, enums, functions (an empty closure cell
+  included), ``functools.partial``, and objects that say what they are (``_stable_key()``). Anything else, and any function
   or class defined outside :data:`PACKAGES` (a user's script: its code is not in the key
   below), makes the program **not stored** (:class:`Unstable`): it is traced as usual;
 - the caller's description of the arguments (shapes, dtypes, trees, sizes, options);
@@ -124,7 +124,7 @@ def _canon(obj, seen: tuple):
     if isinstance(obj, types.FunctionType):
         if _pkg(obj.__module__) not in PACKAGES:
             raise Unstable(f"function {obj.__module__}.{obj.__qualname__} is outside {PACKAGES}")
-        cells = tuple(_canon(c.cell_contents, seen) for c in obj.__closure__ or ())
+        cells = tuple(_cell(c, seen) for c in obj.__closure__ or ())
         return ("function", obj.__module__, _code(obj.__code__), cells, _canon(obj.__defaults__, seen),
                 _canon(obj.__kwdefaults__, seen))  # fmt: skip
     if isinstance(obj, types.BuiltinFunctionType) or (
@@ -150,6 +150,18 @@ def _canon(obj, seen: tuple):
     if type(obj).__name__ == "PyTreeDef":
         return ("treedef", str(obj))
     raise Unstable(f"no canonical form for {type(obj).__module__}.{type(obj).__qualname__}")
+
+
+def _cell(cell, seen: tuple):
+    """A closure cell's value; an empty one (a variable of the enclosing function that its
+    path never assigned, e.g. a design's matrices where nothing is designed) is a value of
+    its own: once the enclosing call has returned, only a ``nonlocal`` assignment could
+    still fill it."""
+    try:
+        value = cell.cell_contents
+    except ValueError:
+        return ("empty-cell",)
+    return _canon(value, seen)
 
 
 def _where(cls: type) -> str:

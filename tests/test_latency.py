@@ -63,18 +63,22 @@ def test_import_ripjax_is_lazy_and_turns_on_float64(fresh_help_then_import):
 def test_building_every_closed_loop_imports_no_plotting_or_python_control():
     """The designs (LQR, Kalman, L1) call SciPy's solvers directly: python-control would
     bring ``scipy.signal`` and matplotlib into every command (about 1 s). python-control
-    stays the reference of the tests (tests/test_lqg.py)."""
+    stays the reference of the tests (tests/test_lqg.py). The tune command's modules
+    (GA, CMA-ES) do not import optax either: only the gradient tuner uses it."""
     code = (
         "import sys, json, ripjax\n"
         "from ripjax.closed_loop import build\n"
         "for name in ('lqr', 'lqg', 'l1-lqg', 'energy+lqg', 'ebpd+l1-lqg', 'pd'):\n"
         "    build(name, ripjax.preset('rotpen'))\n"
-        "print(json.dumps(sorted(m for m in ('control', 'matplotlib', 'scipy.signal', 'rerun', 'pyarrow')"
-        " if m in sys.modules)))\n"
+        "loops = sorted(m for m in ('control', 'matplotlib', 'scipy.signal', 'rerun', 'pyarrow', 'optax')"
+        " if m in sys.modules)\n"
+        "import ripjax.cli.tune, tuning.runner\n"
+        "tune = sorted(m for m in ('optax', 'control', 'matplotlib') if m in sys.modules)\n"
+        "print(json.dumps([loops, tune]))\n"
     )
     p = _python(code)
     assert p.returncode == 0, p.stderr
-    assert json.loads(p.stdout) == []
+    assert json.loads(p.stdout) == [[], []]
 
 
 def test_sweep_help_names_the_distribution_presets():

@@ -165,3 +165,29 @@ def test_scenarios_from_a_posterior_distribution(plant):
         FitnessConfig(robust=4, scenario_dist="[plants]\nm_p = 1\n")
     with pytest.raises(FitnessError, match=r"fitness.scenario_dist: not valid TOML: .*line 1, column"):
         FitnessConfig(robust=4, scenario_dist="[plant\nm_p = 1\n")
+
+
+def test_a_problems_stored_programs_are_keyed_by_what_it_is_built_from(plant, loop):
+    """The candidate design and the score are stored programs (ripjax.programs): equal
+    problems share a key, and the fitness settings, the space and the precision each
+    change it. Loaded or traced, the score is jax.jit's own bits."""
+    from ripjax import programs
+
+    def key(p, name):
+        return programs.digest(("jit", getattr(p, name).fun), jax.devices()[0])
+
+    cfg = FitnessConfig(duration=0.5)
+    a = Problem(loop, space_preset("thesis"), plant, cfg, preset_name="rotpen")
+    b = Problem(loop, space_preset("thesis"), plant, FitnessConfig(duration=0.5), preset_name="rotpen")
+    assert key(a, "_design") is not None and key(a, "_score") is not None
+    assert (key(a, "_design"), key(a, "_score")) == (key(b, "_design"), key(b, "_score"))
+    other_cfg = Problem(loop, space_preset("thesis"), plant, FitnessConfig(duration=0.5, fail_penalty=1.0),
+                        preset_name="rotpen")  # fmt: skip
+    assert key(other_cfg, "_score") != key(a, "_score")
+    lqr_space = Problem(loop, space_preset("lqr-robust", "pd+lqr", plant), plant, cfg, preset_name="rotpen")
+    assert key(lqr_space, "_design") != key(a, "_design")
+    assert key(a.with_dtype("float32"), "_design") != key(a, "_design")
+    z = jnp.asarray([[0.2, 0.4, 0.6, 0.8], [0.9, 0.1, 0.5, 0.5]])
+    met = a.metrics(z)
+    np.testing.assert_array_equal(np.asarray(a._score(met)), np.asarray(jax.jit(a._score.fun)(met)))
+    np.testing.assert_array_equal(np.asarray(b._score(met)), np.asarray(a._score(met)))

@@ -52,6 +52,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+from ripjax import programs
 from ripjax.batch import cast_floats
 from ripjax.closed_loop import ClosedLoop
 from ripjax.engine import Metrics, simulate
@@ -305,8 +306,20 @@ class Problem:
         self.preset_name = preset_name
         self._twins: dict = {}
         self._programs: dict = {}  # compiled programs of this problem that tuners share (tuning.grad)
-        self._design = jax.jit(jax.vmap(self.gains_ok))
-        self._score = jax.jit(lambda met: self.reduce(self.cost_of(met)).astype(jnp.float64))
+
+        def design(z):
+            return jax.vmap(self.gains_ok)(z)
+
+        def score(met):
+            return self.reduce(self.cost_of(met)).astype(jnp.float64)
+
+        # stored programs (ripjax.programs): a warm `ripjax tune` loads them, untraced
+        self._design, self._score = programs.jit(design), programs.jit(score)
+
+    def _stable_key(self):
+        """What the problem's designs and scores are built from (:mod:`ripjax.programs`):
+        everything else it holds is derived from these."""
+        return (self.loop, self.space, self.plant, self.cfg, self.dtype)
 
     @property
     def m(self) -> int:

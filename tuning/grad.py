@@ -75,7 +75,6 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from ripjax.closed_loop import parse_name
 from ripjax.controllers.base import Controller
@@ -319,7 +318,11 @@ def _reduce_grad(problem: Problem, w, costs, gz):
 
 @functools.cache
 def _adam(clip: float, learning_rate: float):
-    """``(optimizer, jitted update)``: clipping then Adam, one per process and settings."""
+    """``(optimizer, jitted update)``: clipping then Adam, one per process and settings.
+    optax is imported here, by the gradient tuner only: ``ripjax tune``'s GA and CMA-ES
+    runs import this module (``tuning.runner``) but not optax (0.07-0.35 s, 2026-12-15)."""
+    import optax
+
     opt = optax.chain(optax.clip_by_global_norm(clip), optax.adam(learning_rate))
 
     def update(w, state, g):
