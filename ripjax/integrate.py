@@ -21,21 +21,10 @@ one per array it must materialize, and copies cheap producers into every consume
 kernel. Each stage's accelerations end in a division (see
 ``dynamics._accelerations_sc``), which XLA does not duplicate: they are computed once per
 stage, and the cheap combinations ``x + a k`` are recomputed where they are used.
-
-:func:`derivative` hands the stage's two accelerations on as one stacked array behind an
-``optimization_barrier``, so that XLA computes them in **one** kernel. Apart they were
-two kernels, each evaluating the stage's sine and cosine, plus one kernel per Coulomb
-``tanh`` (an "expensive" op used by both, so never copied into them): four kernels and
-two sin/cos per stage, now one and one. In the optimized HLO of the LQG rollout step
-(two plant steps, batch 4096, float32): 72 -> 52 kernels, 16 -> 8 sin/cos, 1435 -> 855
-multiply/add/subtract (``experiments/bench_engine.py``'s ``hlo_step`` counts them). The
-arithmetic is the same, op for op: the results are bitwise those without it (tests).
-Without the barrier XLA's simplifier would slice the stack apart again.
 """
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from .dynamics import _accelerations_sc, motor_torque
@@ -61,8 +50,7 @@ def derivative(p: PlantParams, xs, tau_in, tau_p, input: str = "voltage"):
     tau = motor_torque(p, tau_in, thd) if input == "voltage" else tau_in
     s, c = sincos(al)
     thdd, aldd = _accelerations_sc(p, s, c, thd, ald, tau, tau_p)
-    acc = jax.lax.optimization_barrier(jnp.stack([thdd, aldd]))  # one kernel: the module docstring
-    return (thd, acc[0], ald, acc[1])
+    return (thd, thdd, ald, aldd)
 
 
 def rk4_step(p: PlantParams, xs, u, tau_p, h, input: str = "voltage"):
