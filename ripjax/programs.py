@@ -15,9 +15,10 @@ The key (:func:`digest`) covers everything a trace can depend on:
   nested code included), its closure's values and its defaults, recursively; plain values
   (numbers exactly, strings, arrays by dtype/shape/bytes), tuples, lists, dicts, frozen
   dataclasses and named tuples by their fields, enums, functions (an empty closure cell
-  included), ``functools.partial``, and objects that say what they are (``_stable_key()``). Anything else, and any function
-  or class defined outside :data:`PACKAGES` (a user's script: its code is not in the key
-  below), makes the program **not stored** (:class:`Unstable`): it is traced as usual;
+  included), ``functools.partial``, and objects that say what they are
+  (``_stable_key()``). Anything else, and any function or class defined outside
+  :data:`PACKAGES` (a user's script: its code is not in the key below), makes the program
+  **not stored** (:class:`Unstable`): it is traced as usual;
 - the caller's description of the arguments (shapes, dtypes, trees, sizes, options);
 - the source of :data:`PACKAGES` (every ``.py`` file: an edit starts new entries, so the
   globals a function reads and the functions it calls are covered), the versions of
