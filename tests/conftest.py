@@ -7,7 +7,7 @@ its memory. So:
 - two pytest-xdist workers (``addopts`` in pyproject.toml: ``-n 2 --dist loadfile``), each
   running whole test files: XLA compiles on one thread, so two processes use the two cores
   (measured on the idle 2-core machine: 15:13 serial, 8:35 with two workers). Each worker
-  imports this file and so has its own cache folder below;
+  imports this file, and all of them use the one cache folder below;
 - one JAX persistent compilation cache for the whole session, in a fresh temporary folder
   (a run starts cold: nothing from an earlier run or from ``~/.cache`` is reused), made
   by the process that imports this file first (pytest's controller, or a serial run) and
@@ -18,7 +18,8 @@ its memory. So:
   (its compile options name paths inside it), so one folder per worker would share
   nothing; with a size limit set, JAX reads and writes entries under a file lock
   (``filelock``), so two processes never see each other's half-written entry. Measured
-  on the 2 cores: 11:17 with a folder per worker, 10:11 with one (2026-12-15);
+  on the 2 cores (2026-12-15): 11:17 with a folder per worker, 10:11 with one, in two
+  profiled runs; ``.ci/run`` then took 11:36-12:02 with one, as noisy as the difference;
 - ``jax.clear_caches()`` after every test module: the executables of a module are freed
   (another module that needs one loads it from the cache above), the device runner's
   (``ripjax.parallel``) with them, and the C heap's free

@@ -317,8 +317,9 @@ class Problem:
         self._design, self._score = programs.jit(design), programs.jit(score)
 
     def _stable_key(self):
-        """What the problem's designs and scores are built from (:mod:`ripjax.programs`):
-        everything else it holds is derived from these."""
+        """What the problem's design and score programs are built from
+        (:mod:`ripjax.programs`): the writer and the cost are derived from these; the
+        devices, ``shard_min`` and the preset's name play no part in either."""
         return (self.loop, self.space, self.plant, self.cfg, self.dtype)
 
     @property
