@@ -8,18 +8,59 @@ preset, a sub-grid, a prefix of a GA's generations, or the committed best candid
 re-scored), writes it under ``--out`` (a scratch folder; never ``docs/results``), and
 compares it with the committed ``docs/results/NAME.json`` through :func:`differences`.
 Timings are not compared (:data:`NOT_COMPARED`).
+
+Platforms. A run's last bits depend on the machine as well as on the code: OpenBLAS picks
+its kernels for the CPU (``Haswell``, ``SkylakeX``, ...), and those round the designs'
+small matrix products (``expm``, the Riccati and Lyapunov solves) differently; XLA
+compiles for the CPU's vector width. Most results are the same bits everywhere, but the
+loops that read quantized, noisy encoders amplify a last-bit change in a gain into a
+visibly different trajectory. So every result written records :func:`platform`, and a
+script whose results are known to move across platforms passes ``other_platform_rtol``
+to :func:`report`: committed on this platform, its numbers must still agree to 1e-9;
+committed on another, to that tolerance (flags and counts still exactly).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import ctypes
 import math
+from functools import cache
 from pathlib import Path
 
 OUT = Path(__file__).resolve().parent.parent / "docs" / "results"
 # keys that hold measurements of the machine, not of the experiment
-NOT_COMPARED = frozenset({"wall_s", "timing", "load", "fit_s", "compute_s", "compile_s", "quick"})
+NOT_COMPARED = frozenset({"wall_s", "timing", "load", "fit_s", "compute_s", "compile_s", "quick", "platform"})
+# Measured 2026-12-21: the committed exp2_alqg_vs_lqg and l1_vs_lqg_masses results of an
+# AVX-512 machine (OpenBLAS SkylakeX-class kernels) recomputed on an AVX2 one (Haswell kernels),
+# same code: every success and divergence flag the same, numbers apart by at most 0.57 %
+# (exp2) and 2.6 % (one plant's IAE in the mass grid); 5 % leaves room for a third CPU.
+OTHER_PLATFORM_RTOL = 5e-2
+
+
+@cache
+def platform() -> dict:
+    """What a run's last bits depend on beyond the code: the kernels OpenBLAS chose for this
+    CPU (numpy's copy, then SciPy's) and the CPU's widest vector instructions (XLA's code)."""
+    import numpy  # noqa: F401  (loads the BLAS libraries read below)
+    import scipy.linalg  # noqa: F401
+
+    cores = []
+    for path in sorted({line.split()[-1] for line in open("/proc/self/maps") if "openblas" in line.lower()}
+                       if Path("/proc/self/maps").is_file() else ()):  # fmt: skip
+        lib = ctypes.CDLL(path)
+        for sym in ("scipy_openblas_get_corename64_", "scipy_openblas_get_corename", "openblas_get_corename"):
+            f = getattr(lib, sym, None)
+            if f is not None:
+                f.restype = ctypes.c_char_p
+                cores.append(f().decode())
+                break
+    flags = set()
+    if Path("/proc/cpuinfo").is_file():
+        flags = {w for line in open("/proc/cpuinfo") if line.startswith("flags") for w in line.split()}
+    isa = next((i for i in ("avx512f", "avx2", "avx", "sse4_2") if i in flags), "unknown")
+    return {"blas": "/".join(cores) or "unknown", "isa": isa}
 
 
 def add_quick_args(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -48,7 +89,7 @@ def out_dir(args: argparse.Namespace) -> Path:
 def write_results(name: str, results: dict, text: str, out: Path = OUT) -> None:
     """Write ``OUT/NAME.json`` (``results``) and ``NAME.md`` (``text``), and print the table."""
     out.mkdir(parents=True, exist_ok=True)
-    (out / f"{name}.json").write_text(json.dumps(results, indent=1))
+    (out / f"{name}.json").write_text(json.dumps({**results, "platform": platform()}, indent=1))
     (out / f"{name}.md").write_text(text)
     print(text)
 
@@ -82,6 +123,8 @@ def differences(fresh, saved, rtol: float = 1e-9, atol: float = 1e-12, path: str
         return [d for i, (a, b) in enumerate(zip(fresh, saved)) for d in differences(a, b, rtol, atol, f"{path}[{i}]")]
     if isinstance(fresh, bool) or fresh is None or isinstance(fresh, str):
         return [] if fresh == saved and type(fresh) is type(saved) else [f"{path}: {fresh!r} here, {saved!r} committed"]
+    if isinstance(fresh, int) and isinstance(saved, int) and not isinstance(saved, bool):  # counts: exactly
+        return [] if fresh == saved else [f"{path}: {fresh!r} here, {saved!r} committed"]
     if isinstance(fresh, (int, float)):
         if isinstance(saved, bool) or not isinstance(saved, (int, float)):
             return [f"{path}: {fresh!r} here, {saved!r} committed"]
@@ -99,10 +142,18 @@ def _short(v) -> str:
     return s if len(s) < 60 else s[:57] + "..."
 
 
-def report(name: str, fresh: dict, saved: dict | None = None, **tol) -> int:
+def report(name: str, fresh: dict, saved: dict | None = None, *, other_platform_rtol: float | None = None,
+           **tol) -> int:
     """Compare ``fresh`` with the committed ``NAME.json`` (or ``saved``), print the verdict;
-    0 if reproduced, 1 if not."""
-    diffs = differences(fresh, committed(name) if saved is None else saved, **tol)
+    0 if reproduced, 1 if not. With ``other_platform_rtol``, numbers committed on another
+    :func:`platform` (or on an unrecorded one) are compared to that relative tolerance."""
+    saved = committed(name) if saved is None else saved
+    there = saved.get("platform") if isinstance(saved, dict) else None
+    if other_platform_rtol is not None and there != platform():
+        print(f"{name}: committed on {there or 'an unrecorded platform'}, recomputed on {platform()}:"
+              f" numbers compared to rtol {other_platform_rtol:g}, flags and counts exactly")  # fmt: skip
+        tol = {**tol, "rtol": other_platform_rtol}
+    diffs = differences(fresh, saved, **tol)
     if diffs:
         print(f"{name}: {len(diffs)} numbers differ from docs/results/{name}.json:")
         for d in diffs[:20]:

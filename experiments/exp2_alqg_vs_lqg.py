@@ -42,7 +42,7 @@ import ripjax
 from ripjax.closed_loop import build
 from ripjax.batch import rollout_batch
 from ripjax.viz import figures as F
-from _results import OUT, add_quick_args, out_dir, report, write_results  # experiments/_results.py
+from _results import NOT_COMPARED, OTHER_PLATFORM_RTOL, OUT, add_quick_args, out_dir, report, write_results  # experiments/_results.py
 
 TILT = np.deg2rad(15.66)
 SENSOR = {"noise_std": [1e-3, 1e-3], "counts_per_rev": 2048.0}
@@ -135,8 +135,10 @@ def success_maps(out: Path) -> dict:
     if not f.is_file():
         return {}
     grid = json.loads(f.read_text())
-    out = {}
+    maps = {}
     for preset, res in grid.items():
+        if preset in NOT_COMPARED:  # the platform it was computed on
+            continue
         p = ripjax.preset(preset)
         for label, key in (("LQG", "lqg"), ("L1-LQG", "l1-lqg (gradient, thesis Γ = 1.5)")):
             if key not in res:
@@ -149,8 +151,8 @@ def success_maps(out: Path) -> dict:
             F.success_map(xs, ys, z, out / name, xlabel="arm mass m_a [kg]", ylabel="pendulum mass m_p [kg]",
                           zlabel="share of ±15.66° tilts balanced", marker=(float(p.m_a), float(p.m_p)),
                           title=f"{preset}, {label}: balanced from ±15.66° (grid of l1_vs_lqg_masses.py)")  # fmt: skip
-            out[f"{preset} {label}"] = f"{name}.png ({res[key]['success_rate']:.1%} of {res[key]['n']})"
-    return out
+            maps[f"{preset} {label}"] = f"{name}.png ({res[key]['success_rate']:.1%} of {res[key]['n']})"
+    return maps
 
 
 def table(results: dict, maps: dict) -> str:
@@ -201,7 +203,7 @@ def main(argv=None) -> int:
     results["wall_s"] = time.perf_counter() - t0
     if args.quick:  # one loop: no table
         write_results("exp2_alqg_vs_lqg", results, json.dumps(results, indent=1) + "\n", out)
-        return report("exp2_alqg_vs_lqg", results)
+        return report("exp2_alqg_vs_lqg", results, other_platform_rtol=OTHER_PLATFORM_RTOL)  # noisy encoders: see _results
     write_results("exp2_alqg_vs_lqg", results, table(results, maps), out)
     print(f"experiment 2 done in {results['wall_s']:.1f} s")
     return 0

@@ -26,7 +26,7 @@ import numpy as np
 import ripjax
 from ripjax.closed_loop import build
 from ripjax.batch import rollout_batch
-from _results import add_quick_args, out_dir, report, write_results  # experiments/_results.py
+from _results import OTHER_PLATFORM_RTOL, add_quick_args, out_dir, report, write_results  # experiments/_results.py
 
 N_ARM, N_PEND = 9, 9
 ARM = np.geomspace(0.06, 3.0, N_ARM)
@@ -121,7 +121,7 @@ def main(argv=None) -> int:
     if args.quick:
         results = {"rotpen": run("rotpen", ("lqg",))}
         write_results("l1_vs_lqg_masses", results, table(results), out)
-        return report("l1_vs_lqg_masses", results)
+        return report("l1_vs_lqg_masses", results, other_platform_rtol=OTHER_PLATFORM_RTOL)  # noisy encoders: see _results
     results = {pre: run(pre) for pre in ("qube2", "rotpen")}
     write_results("l1_vs_lqg_masses", results, table(results), out)
     return 0

@@ -99,3 +99,63 @@ def test_differences_finds_every_kind_of_change():
     assert _results.differences({"a": [1.0, 2.0]}, {"a": [1.0]}) != []
     assert _results.differences({"a": float("inf")}, {"a": 1e308}) != []
     assert _results.differences({"a": 1.0, "wall_s": 3.0}, {"a": 1.0, "wall_s": 9.0}) == []  # timings not compared
+
+
+def test_counts_are_compared_exactly_whatever_the_tolerance():
+    assert _results.differences({"n": 117}, {"n": 116}, rtol=0.5) != []
+    assert _results.differences({"x": 1.1}, {"x": 1.0}, rtol=0.5) == []
+
+
+def test_report_is_exact_on_the_committing_platform_and_loose_only_where_asked(capsys):
+    here = _results.platform()
+    assert here["isa"] != "" and set(here) == {"blas", "isa"}
+    saved = {"x": 1.0, "ok": True, "n": 3, "platform": here}
+    nudged = {"x": 1.0 + 1e-3, "ok": True, "n": 3}
+    # committed here: a 1e-3 change is a difference, with or without the other-platform tolerance
+    assert _results.report("t", nudged, saved) == 1
+    assert _results.report("t", nudged, saved, other_platform_rtol=5e-2) == 1
+    # committed on another platform (or an unrecorded one): the tolerance applies, where asked only
+    for there in ({**here, "blas": "SkylakeX"}, None):
+        other = {k: v for k, v in {**saved, "platform": there}.items() if v is not None}
+        assert _results.report("t", nudged, other, other_platform_rtol=5e-2) == 0
+        assert _results.report("t", nudged, other) == 1
+        assert _results.report("t", {**nudged, "x": 1.1}, other, other_platform_rtol=5e-2) == 1
+        assert _results.report("t", {**nudged, "ok": False}, other, other_platform_rtol=5e-2) == 1  # flags exactly
+        assert _results.report("t", {**nudged, "n": 4}, other, other_platform_rtol=5e-2) == 1  # counts exactly
+    assert "numbers compared to rtol 0.05" in capsys.readouterr().out
+
+
+def test_written_results_record_their_platform(tmp_path):
+    _results.write_results("t", {"x": 1.0}, "x = 1\n", tmp_path)
+    assert json.loads((tmp_path / "t.json").read_text()) == {"x": 1.0, "platform": _results.platform()}
+
+
+def _mass_grid_rows(text):
+    """(preset, controller) -> 'rate % [lo, hi]' from l1_vs_lqg_masses.md's table."""
+    rows = {}
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if len(cells) == 6 and cells[2].endswith(")") and "%" in cells[2]:
+            rate = cells[2].split("%")[0]
+            lo, hi = (c.strip(" %") for c in cells[3].strip("[]").split(","))
+            rows[cells[0], cells[1]] = f"{rate} % [{lo}, {hi}]"
+    return rows
+
+
+def test_controllers_md_quotes_the_committed_mass_grid():
+    rows = _mass_grid_rows((ROOT / "docs/results/l1_vs_lqg_masses.md").read_text())
+    assert len(rows) == 6
+    doc = (ROOT / "docs/controllers.md").read_text()
+    for preset in ("qube2", "rotpen"):
+        line = next(ln for ln in doc.splitlines() if ln.startswith(f"| {preset} ") and "% [" in ln)
+        quoted = [r for (p, _), r in rows.items() if p == preset]  # lqg, l1-lqg gradient, l1-lqg pwc
+        assert len(quoted) == 3 and all(q in line.replace("**", "") for q in quoted), (preset, quoted, line)
+
+
+def test_exp2_draws_the_success_maps_of_the_committed_grid(tmp_path):
+    """The full run's last step (not in its quick mode): it once failed on every full run."""
+    maps = _load("exp2_alqg_vs_lqg").success_maps(tmp_path)
+    assert sorted(maps) == ["qube2 L1-LQG", "qube2 LQG", "rotpen L1-LQG", "rotpen LQG"]
+    assert "(14.8% of 162)" in maps["qube2 L1-LQG"]
+    for v in maps.values():
+        assert (tmp_path / v.split()[0]).stat().st_size > 0

@@ -117,7 +117,10 @@ def _zoh(a, b, ts):
     blk = np.zeros((n + m, n + m))
     blk[:n, :n], blk[:n, n:] = a, b
     e = scipy.linalg.expm(blk * ts)
-    return e[:n, :n], e[:n, n:]
+    # contiguous copies, as control.c2d returns: numpy's matmul takes another BLAS path for a
+    # strided view, and on some CPUs (AVX2, not AVX-512) that path rounds the gain's last bit
+    # differently from control.dlqr on the same values
+    return np.ascontiguousarray(e[:n, :n]), np.ascontiguousarray(e[:n, n:])
 
 
 def _lqr_gain(a, b, Q, R, discrete: bool):
