@@ -16,6 +16,13 @@ The backend tag is read without starting a JAX backend (``JAX_PLATFORMS`` if set
 ``XLA_FLAGS`` (devices per host) afterwards. JAX's own key includes the platform, so a
 wrong tag can only put entries in a shared folder, never load a wrong executable.
 
+Processes sharing the folder. Without a size limit JAX writes and reads entries unlocked,
+so two commands started at once can meet a half-written entry (a warning, then a
+recompilation). So :func:`enable` sets a limit too large to evict anything
+(:data:`NO_EVICTION`, 1 TiB) where ``filelock`` is installed (a dependency of ripjax):
+JAX then reads and writes every entry under the folder's file lock. A limit the user set
+(``JAX_COMPILATION_CACHE_MAX_SIZE``, ``jax_compilation_cache_max_size``) is kept.
+
 The cache is never needed for correctness: if the folder cannot be created,
 :func:`enable` warns once on stderr and the process compiles as usual. Standard library
 only at import; JAX is imported inside :func:`enable`.
@@ -25,13 +32,14 @@ from __future__ import annotations
 
 import os
 import sys
-from importlib import metadata
+from importlib import metadata, util
 from pathlib import Path
 
-__all__ = ["ENV", "OFF_VALUES", "base_dir", "cache_dir", "enable", "backend_tag"]
+__all__ = ["ENV", "OFF_VALUES", "NO_EVICTION", "base_dir", "cache_dir", "enable", "backend_tag"]
 
 ENV = "RIPJAX_CACHE_DIR"
 OFF_VALUES = ("off", "0", "none", "false", "no")
+NO_EVICTION = 1 << 40  # bytes: a size limit that turns JAX's entry locking on and evicts nothing
 
 
 def base_dir() -> Path | None:
@@ -94,4 +102,6 @@ def enable(path: str | Path | None = None) -> Path | None:
     jax.config.update("jax_compilation_cache_dir", str(folder))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    if jax.config.jax_compilation_cache_max_size == -1 and util.find_spec("filelock") is not None:
+        jax.config.update("jax_compilation_cache_max_size", NO_EVICTION)  # entries read and written under a lock
     return folder

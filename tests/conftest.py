@@ -17,7 +17,8 @@ its memory. So:
   by every other process and after every cache clearing. The folder is part of JAX's key
   (its compile options name paths inside it), so one folder per worker would share
   nothing; with a size limit set, JAX reads and writes entries under a file lock
-  (``filelock``), so two processes never see each other's half-written entry. Measured
+  (``filelock``, as ``ripjax.compile_cache.enable`` sets for users), so two processes never
+  see each other's half-written entry. Measured
   on the 2 cores (2026-12-15): 11:17 with a folder per worker, 10:11 with one, in two
   profiled runs; ``.ci/run`` then took 11:36-12:02 with one, as noisy as the difference;
 - ``jax.clear_caches()`` after every test module: the executables of a module are freed

@@ -158,3 +158,25 @@ def test_bench_latency_quick_table_matches_json(tmp_path):
         assert sum(r["parts_s"].values()) == pytest.approx(r["wall_s"], rel=0.05, abs=0.05)
     helps = [r for r in res["rows"] if r["command"] == "help"]
     assert all(r["n_backend_compiles"] == 0 for r in helps)
+
+
+def test_two_commands_sharing_the_cache_lock_its_entries(tmp_path):
+    """enable() sets a size limit that evicts nothing, so that JAX reads and writes entries
+    under its file lock; a limit the user set is kept."""
+    code = (
+        "import jax, json\n"
+        "from ripjax.compile_cache import enable, NO_EVICTION\n"
+        "folder = enable()\n"
+        "jax.jit(lambda x: x * 2.0)(1.0).block_until_ready()\n"
+        "print(json.dumps({'max': jax.config.jax_compilation_cache_max_size, 'no_eviction': NO_EVICTION,"
+        " 'lock': (folder / '.lockfile').exists()}))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_MAX_SIZE"}
+    run = lambda extra: subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                                       env={**env, "PYTHONPATH": str(ROOT), "RIPJAX_CACHE_DIR": str(tmp_path / "c"), **extra})  # noqa: E731  fmt: skip
+    p = run({})
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout)
+    assert r["max"] == r["no_eviction"] >= 1 << 40 and r["lock"], r
+    p = run({"JAX_COMPILATION_CACHE_MAX_SIZE": str(1 << 30)})
+    assert p.returncode == 0 and json.loads(p.stdout)["max"] == 1 << 30, p.stderr
