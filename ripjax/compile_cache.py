@@ -20,7 +20,9 @@ Processes sharing the folder. Without a size limit JAX writes and reads entries 
 so two commands started at once can meet a half-written entry (a warning, then a
 recompilation). So :func:`enable` sets a limit too large to evict anything
 (:data:`NO_EVICTION`, 1 TiB) where ``filelock`` is installed (a dependency of ripjax):
-JAX then reads and writes every entry under the folder's file lock. A limit the user set
+JAX then reads and writes every entry under the folder's file lock. Entries written
+without a limit (by an older ripjax, or JAX alone) get the access-time file that the
+limited cache expects beside each entry first. A limit the user set
 (``JAX_COMPILATION_CACHE_MAX_SIZE``, ``jax_compilation_cache_max_size``) is kept.
 
 The cache is never needed for correctness: if the folder cannot be created,
@@ -103,5 +105,27 @@ def enable(path: str | Path | None = None) -> Path | None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     if jax.config.jax_compilation_cache_max_size == -1 and util.find_spec("filelock") is not None:
-        jax.config.update("jax_compilation_cache_max_size", NO_EVICTION)  # entries read and written under a lock
+        if _stamp_unlocked_entries(folder):
+            jax.config.update("jax_compilation_cache_max_size", NO_EVICTION)  # entries read and written under a lock
     return folder
+
+
+def _stamp_unlocked_entries(folder: Path) -> bool:
+    """Give every entry that a process without a size limit wrote (``KEY-cache`` alone) the
+    access-time file (``KEY-atime``) that JAX's size-limited cache reads beside each entry
+    (without it, every later write warns and is not cached). ``False`` where the folder
+    could not be fixed: the cache then stays unlocked."""
+    import time
+
+    import filelock
+
+    try:
+        with filelock.FileLock(folder / ".lockfile", timeout=10):
+            stamp = time.time_ns().to_bytes(8, "little")
+            for entry in folder.glob("*-cache"):
+                atime = entry.with_name(entry.name[: -len("-cache")] + "-atime")
+                if not atime.exists():
+                    atime.write_bytes(stamp)
+    except (OSError, filelock.Timeout):
+        return False
+    return True

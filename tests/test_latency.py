@@ -162,21 +162,38 @@ def test_bench_latency_quick_table_matches_json(tmp_path):
 
 def test_two_commands_sharing_the_cache_lock_its_entries(tmp_path):
     """enable() sets a size limit that evicts nothing, so that JAX reads and writes entries
-    under its file lock; a limit the user set is kept."""
+    under its file lock, in a folder that a process without the limit filled before too
+    (JAX's limited cache needs an access-time file beside each entry: without it every
+    write warns); a limit the user set is kept."""
+    old = (  # JAX alone, no size limit: entries without access-time files
+        "import jax\n"
+        "from ripjax.compile_cache import cache_dir\n"
+        "f = cache_dir(); f.mkdir(parents=True)\n"
+        "jax.config.update('jax_compilation_cache_dir', str(f))\n"
+        "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)\n"
+        "jax.jit(lambda x: x * 2.0)(1.0).block_until_ready()\n"
+        "jax.jit(lambda x: x * 3.0)(1.0).block_until_ready()\n"  # not read below: stamped by enable() alone
+    )
     code = (
         "import jax, json\n"
         "from ripjax.compile_cache import enable, NO_EVICTION\n"
         "folder = enable()\n"
-        "jax.jit(lambda x: x * 2.0)(1.0).block_until_ready()\n"
+        "jax.jit(lambda x: x * 2.0)(1.0).block_until_ready()\n"  # read
+        "jax.jit(lambda x: x * 4.0)(1.0).block_until_ready()\n"  # written
         "print(json.dumps({'max': jax.config.jax_compilation_cache_max_size, 'no_eviction': NO_EVICTION,"
-        " 'lock': (folder / '.lockfile').exists()}))\n"
+        " 'lock': (folder / '.lockfile').exists(), 'entries': len(list(folder.glob('*-cache'))),"
+        " 'stamped': len(list(folder.glob('*-atime')))}))\n"
     )
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_MAX_SIZE"}
-    run = lambda extra: subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                                       env={**env, "PYTHONPATH": str(ROOT), "RIPJAX_CACHE_DIR": str(tmp_path / "c"), **extra})  # noqa: E731  fmt: skip
-    p = run({})
+    run = lambda c, extra={}: subprocess.run([sys.executable, "-c", c], capture_output=True, text=True, timeout=120,
+                                             env={**env, "PYTHONPATH": str(ROOT), "RIPJAX_CACHE_DIR": str(tmp_path / "c"),
+                                                  **extra})  # noqa: E731  fmt: skip
+    p = run(old)
     assert p.returncode == 0, p.stderr
+    p = run(code)
+    assert p.returncode == 0 and "Error" not in p.stderr, p.stderr
     r = json.loads(p.stdout)
     assert r["max"] == r["no_eviction"] >= 1 << 40 and r["lock"], r
-    p = run({"JAX_COMPILATION_CACHE_MAX_SIZE": str(1 << 30)})
+    assert r["entries"] == r["stamped"] >= 3, r
+    p = run(code, {"JAX_COMPILATION_CACHE_MAX_SIZE": str(1 << 30)})
     assert p.returncode == 0 and json.loads(p.stdout)["max"] == 1 << 30, p.stderr
