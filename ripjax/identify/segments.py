@@ -111,9 +111,11 @@ def predict_segment(p: PlantParams, x0, v, ts: float, n_sub: int):
 
     def sample(xs, vv):
         v_prev, v_new = vv
-        for j in range(n_sub):
-            u = delayed_input(v_prev, v_new, j, h, p.delay)
-            xs = rk4_step(p, xs, u, zero, h)
+
+        def sub(j, xs):
+            return rk4_step(p, xs, delayed_input(v_prev, v_new, j, h, p.delay), zero, h)
+
+        xs = jax.lax.fori_loop(0, n_sub, sub, xs)
         return xs, jnp.stack([xs[0], xs[2]])
 
     xs0 = (x0[0], x0[1], x0[2], x0[3])
