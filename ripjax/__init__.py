@@ -33,15 +33,27 @@ _LAZY = {
 }
 
 
+def _atomic_cache_entries() -> None:
+    """JAX's persistent-cache entries written atomically (:func:`ripjax.compile_cache.atomic_entries`)."""
+    try:
+        from .compile_cache import atomic_entries
+
+        atomic_entries()
+    except Exception:  # never a reason for an import to fail
+        pass
+
+
 def _enable_x64_when_jax_loads() -> None:
     """``jax_enable_x64`` on, now if JAX is loaded, else right after it is first imported.
 
     A one-shot import hook wraps JAX's module loader: JAX's config then holds float64
     before any ripjax (or user) code can create an array, exactly as an eager
-    ``jax.config.update`` at ``import ripjax`` did, without importing JAX here.
+    ``jax.config.update`` at ``import ripjax`` did, without importing JAX here. The
+    persistent cache's entries are made atomic at the same moment (:func:`_atomic_cache_entries`).
     """
     if "jax" in _sys.modules:
         _sys.modules["jax"].config.update("jax_enable_x64", True)
+        _atomic_cache_entries()
         return
 
     class _X64Hook:
@@ -58,6 +70,7 @@ def _enable_x64_when_jax_loads() -> None:
             def exec_then_enable(module):
                 exec_module(module)
                 module.config.update("jax_enable_x64", True)
+                _atomic_cache_entries()
 
             spec.loader.exec_module = exec_then_enable
             return spec

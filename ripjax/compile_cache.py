@@ -16,14 +16,14 @@ The backend tag is read without starting a JAX backend (``JAX_PLATFORMS`` if set
 ``XLA_FLAGS`` (devices per host) afterwards. JAX's own key includes the platform, so a
 wrong tag can only put entries in a shared folder, never load a wrong executable.
 
-Processes sharing the folder. Without a size limit JAX writes and reads entries unlocked,
-so two commands started at once can meet a half-written entry (a warning, then a
-recompilation). So :func:`enable` sets a limit too large to evict anything
-(:data:`NO_EVICTION`, 1 TiB) where ``filelock`` is installed (a dependency of ripjax):
-JAX then reads and writes every entry under the folder's file lock. Entries written
-without a limit (by an older ripjax, or JAX alone) get the access-time file that the
-limited cache expects beside each entry first. A limit the user set
-(``JAX_COMPILATION_CACHE_MAX_SIZE``, ``jax_compilation_cache_max_size``) is kept.
+Processes sharing the folder. JAX writes an entry in place (``Path.write_bytes``), so a
+command started beside another could read a half-written entry (a warning, then a
+recompilation). :func:`atomic_entries` makes JAX write each entry to a temporary file
+and rename it into place, so a reader sees a whole entry or none. It is called by
+:func:`enable` and, through the import hook of :mod:`ripjax`, as soon as JAX is loaded in
+a process that imported ripjax. (JAX's own remedy, a size limit, locks the folder but
+then lists and stats every entry at each write: measured 0.13 ms per write without it,
+184 ms with 2 000 entries, on the 2-core machine, 2026-12-21.)
 
 The cache is never needed for correctness: if the folder cannot be created,
 :func:`enable` warns once on stderr and the process compiles as usual. Standard library
@@ -34,14 +34,13 @@ from __future__ import annotations
 
 import os
 import sys
-from importlib import metadata, util
+from importlib import metadata
 from pathlib import Path
 
-__all__ = ["ENV", "OFF_VALUES", "NO_EVICTION", "base_dir", "cache_dir", "enable", "backend_tag"]
+__all__ = ["ENV", "OFF_VALUES", "atomic_entries", "base_dir", "cache_dir", "enable", "backend_tag"]
 
 ENV = "RIPJAX_CACHE_DIR"
 OFF_VALUES = ("off", "0", "none", "false", "no")
-NO_EVICTION = 1 << 40  # bytes: a size limit that turns JAX's entry locking on and evicts nothing
 
 
 def base_dir() -> Path | None:
@@ -104,28 +103,48 @@ def enable(path: str | Path | None = None) -> Path | None:
     jax.config.update("jax_compilation_cache_dir", str(folder))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    if jax.config.jax_compilation_cache_max_size == -1 and util.find_spec("filelock") is not None:
-        if _stamp_unlocked_entries(folder):
-            jax.config.update("jax_compilation_cache_max_size", NO_EVICTION)  # entries read and written under a lock
+    atomic_entries()
     return folder
 
 
-def _stamp_unlocked_entries(folder: Path) -> bool:
-    """Give every entry that a process without a size limit wrote (``KEY-cache`` alone) the
-    access-time file (``KEY-atime``) that JAX's size-limited cache reads beside each entry
-    (without it, every later write warns and is not cached). ``False`` where the folder
-    could not be fixed: the cache then stays unlocked."""
-    import time
-
-    import filelock
-
+def atomic_entries() -> bool:
+    """Make JAX's persistent cache write every entry atomically (a temporary file in the
+    folder, then ``os.replace``) where it evicts nothing and lives on a local file system
+    (JAX's default; with a size limit JAX locks the folder itself). Idempotent; ``False``
+    where JAX's cache internals are not the expected ones (nothing is changed then).
+    Imports JAX's cache module, so only once JAX is loaded."""
     try:
-        with filelock.FileLock(folder / ".lockfile", timeout=10):
-            stamp = time.time_ns().to_bytes(8, "little")
-            for entry in folder.glob("*-cache"):
-                atime = entry.with_name(entry.name[: -len("-cache")] + "-atime")
-                if not atime.exists():
-                    atime.write_bytes(stamp)
-    except (OSError, filelock.Timeout):
+        import pathlib
+
+        from jax._src import lru_cache
+    except ImportError:
         return False
+    cls, suffix = getattr(lru_cache, "LRUCache", None), getattr(lru_cache, "_CACHE_SUFFIX", None)
+    put = getattr(cls, "put", None)
+    if put is None or not isinstance(suffix, str):
+        return False
+    if getattr(put, "_ripjax_atomic", False):
+        return True
+
+    local = getattr(lru_cache, "_is_local_filesystem", lambda p: "://" not in str(p))
+
+    def atomic_put(self, key, value):
+        path = getattr(self, "path", None)
+        if getattr(self, "eviction_enabled", True) or not key or path is None or not local(str(path)):
+            return put(self, key, value)  # JAX's own: locked, or not a local folder
+        path = pathlib.Path(str(path))  # JAX's may be an etils path
+        target = path / f"{key}{suffix}"
+        if target.exists():
+            return None
+        tmp = path / f".{key}{suffix}.{os.getpid()}.tmp"  # not *-cache: never read, listed or evicted as an entry
+        try:
+            tmp.write_bytes(value)
+            os.replace(tmp, target)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+        return None
+
+    atomic_put._ripjax_atomic = True
+    cls.put = atomic_put
     return True

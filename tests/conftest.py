@@ -16,9 +16,10 @@ its memory. So:
   (``ripjax tune``'s own cache), so a program compiled once is loaded, not compiled again,
   by every other process and after every cache clearing. The folder is part of JAX's key
   (its compile options name paths inside it), so one folder per worker would share
-  nothing; with a size limit set, JAX reads and writes entries under a file lock
-  (``filelock``, as ``ripjax.compile_cache.enable`` sets for users), so two processes never
-  see each other's half-written entry. Measured
+  nothing; every process that imports ripjax writes entries atomically
+  (``ripjax.compile_cache.atomic_entries``), so two processes never see each other's
+  half-written entry (JAX's own locking, with a size limit, lists the whole folder at each
+  write). Measured
   on the 2 cores (2026-12-15): 11:17 with a folder per worker, 10:11 with one, in two
   profiled runs; ``.ci/run`` then took 11:36-12:02 with one, as noisy as the difference;
 - ``jax.clear_caches()`` after every test module: the executables of a module are freed
@@ -48,10 +49,8 @@ _CACHE = os.environ["RIPJAX_TEST_CACHE"]
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE  # subprocesses
 os.environ["RIPJAX_CACHE_DIR"] = _CACHE  # ripjax tune's enable_compilation_cache
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.2"
-os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"] = str(1 << 40)
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
-jax.config.update("jax_compilation_cache_max_size", 1 << 40)
 
 
 def pytest_sessionfinish(session, exitstatus):

@@ -160,40 +160,33 @@ def test_bench_latency_quick_table_matches_json(tmp_path):
     assert all(r["n_backend_compiles"] == 0 for r in helps)
 
 
-def test_two_commands_sharing_the_cache_lock_its_entries(tmp_path):
-    """enable() sets a size limit that evicts nothing, so that JAX reads and writes entries
-    under its file lock, in a folder that a process without the limit filled before too
-    (JAX's limited cache needs an access-time file beside each entry: without it every
-    write warns); a limit the user set is kept."""
-    old = (  # JAX alone, no size limit: entries without access-time files
-        "import jax\n"
-        "from ripjax.compile_cache import cache_dir\n"
-        "f = cache_dir(); f.mkdir(parents=True)\n"
-        "jax.config.update('jax_compilation_cache_dir', str(f))\n"
-        "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)\n"
-        "jax.jit(lambda x: x * 2.0)(1.0).block_until_ready()\n"
-        "jax.jit(lambda x: x * 3.0)(1.0).block_until_ready()\n"  # not read below: stamped by enable() alone
-    )
-    code = (
-        "import jax, json\n"
-        "from ripjax.compile_cache import enable, NO_EVICTION\n"
-        "folder = enable()\n"
-        "jax.jit(lambda x: x * 2.0)(1.0).block_until_ready()\n"  # read
-        "jax.jit(lambda x: x * 4.0)(1.0).block_until_ready()\n"  # written
-        "print(json.dumps({'max': jax.config.jax_compilation_cache_max_size, 'no_eviction': NO_EVICTION,"
-        " 'lock': (folder / '.lockfile').exists(), 'entries': len(list(folder.glob('*-cache'))),"
-        " 'stamped': len(list(folder.glob('*-atime')))}))\n"
-    )
-    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_MAX_SIZE"}
-    run = lambda c, extra={}: subprocess.run([sys.executable, "-c", c], capture_output=True, text=True, timeout=120,
-                                             env={**env, "PYTHONPATH": str(ROOT), "RIPJAX_CACHE_DIR": str(tmp_path / "c"),
-                                                  **extra})  # noqa: E731  fmt: skip
-    p = run(old)
-    assert p.returncode == 0, p.stderr
-    p = run(code)
-    assert p.returncode == 0 and "Error" not in p.stderr, p.stderr
-    r = json.loads(p.stdout)
-    assert r["max"] == r["no_eviction"] >= 1 << 40 and r["lock"], r
-    assert r["entries"] == r["stamped"] >= 3, r
-    p = run(code, {"JAX_COMPILATION_CACHE_MAX_SIZE": str(1 << 30)})
-    assert p.returncode == 0 and json.loads(p.stdout)["max"] == 1 << 30, p.stderr
+def test_a_cache_entry_is_never_seen_half_written(tmp_path):
+    """Every process that imports ripjax writes JAX's persistent-cache entries atomically:
+    a reader polling the folder while a large entry is written sees it whole or not at all
+    (JAX alone writes in place: the same poll sees it grow)."""
+    import threading
+
+    from jax._src.lru_cache import LRUCache
+
+    from ripjax.compile_cache import atomic_entries
+
+    assert atomic_entries() and getattr(LRUCache.put, "_ripjax_atomic", False)
+    cache = LRUCache(str(tmp_path), max_size=-1)
+    value = os.urandom(1 << 26)  # 64 MiB: a write of tens of milliseconds
+    seen, done = set(), threading.Event()
+
+    def poll():
+        while not done.is_set():
+            for f in tmp_path.glob("*-cache"):
+                seen.add(f.stat().st_size)
+
+    reader = threading.Thread(target=poll)
+    reader.start()
+    try:
+        for k in range(3):
+            cache.put(f"key{k}", value)
+    finally:
+        done.set()
+        reader.join()
+    assert seen == {len(value)}, sorted(seen)[:5]
+    assert cache.get("key1") == value and sorted(p.name for p in tmp_path.iterdir()) == [f"key{k}-cache" for k in range(3)]
