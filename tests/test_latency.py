@@ -190,3 +190,9 @@ def test_a_cache_entry_is_never_seen_half_written(tmp_path):
         reader.join()
     assert seen == {len(value)}, sorted(seen)[:5]
     assert cache.get("key1") == value and sorted(p.name for p in tmp_path.iterdir()) == [f"key{k}-cache" for k in range(3)]
+
+
+@pytest.mark.parametrize("order", ["import ripjax, jax", "import jax, ripjax"])
+def test_importing_ripjax_makes_the_cache_atomic_whenever_jax_loads(order):
+    p = _python(f"{order}\nfrom jax._src.lru_cache import LRUCache\nprint(getattr(LRUCache.put, '_ripjax_atomic', False))")
+    assert p.returncode == 0 and p.stdout.strip() == "True", p.stderr
