@@ -172,7 +172,7 @@ def test_a_cache_entry_is_never_seen_half_written(tmp_path):
 
     assert atomic_entries() and getattr(LRUCache.put, "_ripjax_atomic", False)
     cache = LRUCache(str(tmp_path), max_size=-1)
-    value = os.urandom(1 << 26)  # 64 MiB: a write of tens of milliseconds
+    value = os.urandom(1 << 24)  # 16 MiB: a write of milliseconds (JAX alone: 9 sizes seen in 3 writes)
     seen, done = set(), threading.Event()
 
     def poll():
