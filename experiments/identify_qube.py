@@ -44,7 +44,7 @@ from ripjax.identify.report import posterior_toml  # noqa: E402
 from ripjax.identify.segments import sample_time  # noqa: E402
 from ripjax.identify.validate import prediction_errors, summarize_errors  # noqa: E402
 from ripjax.params import params_from_dict, params_to_dict  # noqa: E402
-from _results import OUT, write_results  # noqa: E402
+from _results import OUT, differences, write_results  # noqa: E402
 
 FIELDS = ("J_p", "b_p", "c_p", "k_t", "b_a", "c_a", "delay")
 POSTERIOR = OUT / "identify_qube2_posterior.toml"  # the all-logs fit's uncertainty (experiments/identify_robust.py)
@@ -70,7 +70,7 @@ def _fit_summary(r) -> dict:
     )  # fmt: skip
 
 
-def run_qube2(d: Path) -> dict:
+def run_qube2(d: Path, out_dir: Path = OUT) -> dict:
     logs = qube2_logs(d)
     start = ripjax.preset(START)
     folds = []
@@ -85,7 +85,7 @@ def run_qube2(d: Path) -> dict:
     out = _fit_summary(full)
     out["wall_s"] = wall
     out["posterior"] = POSTERIOR.name
-    POSTERIOR.write_text(posterior_toml(full.fit))
+    (out_dir / POSTERIOR.name).write_text(posterior_toml(full.fit))
     return dict(folds=folds, all_logs=out, start=START)
 
 
@@ -165,7 +165,8 @@ def table(r: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="re-evaluate the committed fits and compare")
+    ap.add_argument("--quick", action="store_true", help="re-evaluate the committed fits and compare (writes nothing)")
+    ap.add_argument("--out", type=Path, default=OUT, help="folder for the full run's outputs (default: docs/results)")
     args = ap.parse_args(argv)
     d = shared_realdata_dir()
     if d is None:
@@ -173,12 +174,15 @@ def main(argv=None) -> int:
         return 0
     if args.quick:
         committed = json.loads((OUT / "identify_qube.json").read_text())
+        differ = 0
         for k, (got, want) in check_committed(d, committed).items():
-            print(k, "reproduced" if json.dumps(got, sort_keys=True) == json.dumps(want, sort_keys=True) else
-                  f"DIFFERS: {got} vs {want}")
-        return 0
-    r = dict(qube2=run_qube2(d), qube1=run_qube1(d))
-    write_results("identify_qube", r, table(r))
+            diffs = differences(got, want, rtol=1e-6)  # as tests/test_identify.py checks it
+            differ += bool(diffs)
+            print(k, "reproduced" if not diffs else "DIFFERS: " + "; ".join(diffs[:5]))
+        return 1 if differ else 0
+    args.out.mkdir(parents=True, exist_ok=True)
+    r = dict(qube2=run_qube2(d, args.out), qube1=run_qube1(d))
+    write_results("identify_qube", r, table(r), args.out)
     return 0
 
 

@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 import ripjax  # noqa: E402
 from ripjax.identify.synthetic import RECOVERY_FIELDS, recovery_trial  # noqa: E402
-from _results import write_results  # noqa: E402  (experiments/_results.py)
+from _results import OUT, write_results  # noqa: E402  (experiments/_results.py)
 
 
 def run(n_seeds: int) -> dict:
@@ -64,12 +64,13 @@ def table(r: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="4 seeds, results not written")
+    ap.add_argument("--out", type=Path, default=OUT, help="folder for the full run's outputs (default: docs/results)")
     args = ap.parse_args(argv)
     r = run(4 if args.quick else 20)
     if args.quick:
         print(table(r))
     else:
-        write_results("identify_synthetic", r, table(r))
+        write_results("identify_synthetic", r, table(r), args.out)
     return 0
 
 
