@@ -132,17 +132,11 @@ def atomic_entries() -> bool:
         path = getattr(self, "path", None)
         if getattr(self, "eviction_enabled", True) or not key or path is None or not local(str(path)):
             return put(self, key, value)  # JAX's own: locked, or not a local folder
-        path = pathlib.Path(str(path))  # JAX's may be an etils path
-        target = path / f"{key}{suffix}"
-        if target.exists():
-            return None
-        tmp = path / f".{key}{suffix}.{os.getpid()}.tmp"  # not *-cache: never read, listed or evicted as an entry
-        try:
-            tmp.write_bytes(value)
-            os.replace(tmp, target)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
+        target = pathlib.Path(str(path)) / f"{key}{suffix}"  # JAX's path may be an etils one
+        if not target.exists():
+            from .io import atomic_write_bytes  # a hidden temporary file: never listed as an entry
+
+            atomic_write_bytes(target, value)
         return None
 
     atomic_put._ripjax_atomic = True
