@@ -136,7 +136,7 @@ def atomic_entries() -> bool:
         if not target.exists():
             from .io import atomic_write_bytes  # a hidden temporary file: never listed as an entry
 
-            atomic_write_bytes(target, value)
+            atomic_write_bytes(target, value, fsync=False)  # a cache: a lost entry is compiled again
         return None
 
     atomic_put._ripjax_atomic = True

@@ -68,15 +68,20 @@ def parse_table(text: str, kind: str, source: str, error: type[ValueError]) -> d
     return data
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (temp file in the same folder + rename)."""
+def atomic_write_bytes(path: str | Path, data: bytes, *, fsync: bool = True) -> Path:
+    """Write ``data`` to ``path`` atomically (temp file in the same folder + rename).
+
+    ``fsync=False`` skips forcing the bytes to disk before the rename: readers still see
+    the whole file or none, but a power cut may leave it empty (for caches, which
+    recompute a bad entry; ``fsync`` costs milliseconds per file, more on a busy disk)."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
-            os.fsync(f.fileno())
+            if fsync:
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):

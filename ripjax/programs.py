@@ -521,7 +521,7 @@ def save(key: str | None, blob: bytes | None) -> bool:
         from .io import atomic_write_bytes
 
         folder.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(folder / f"{key}.pkl", blob)
+        atomic_write_bytes(folder / f"{key}.pkl", blob, fsync=False)  # a cache: a lost entry is compiled again
         return True
     except OSError:
         return False
