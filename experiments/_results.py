@@ -23,8 +23,8 @@ committed on another, to that tolerance (flags and counts still exactly).
 from __future__ import annotations
 
 import argparse
-import json
 import ctypes
+import json
 import math
 from functools import cache
 from pathlib import Path
