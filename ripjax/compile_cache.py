@@ -110,7 +110,10 @@ def enable(path: str | Path | None = None) -> Path | None:
 def atomic_entries() -> bool:
     """Make JAX's persistent cache write every entry atomically (a temporary file in the
     folder, then ``os.replace``) where it evicts nothing and lives on a local file system
-    (JAX's default; with a size limit JAX locks the folder itself). Idempotent; ``False``
+    (JAX's default; with a size limit JAX locks the folder itself). An entry already there
+    is kept, unless it is empty: entries are not synced to disk, so a power cut can leave
+    an empty file, which JAX warns about at each read and would otherwise never replace.
+    Idempotent; ``False``
     where JAX's cache internals are not the expected ones (nothing is changed then).
     Imports JAX's cache module, so only once JAX is loaded."""
     try:
@@ -133,7 +136,11 @@ def atomic_entries() -> bool:
         if getattr(self, "eviction_enabled", True) or not key or path is None or not local(str(path)):
             return put(self, key, value)  # JAX's own: locked, or not a local folder
         target = pathlib.Path(str(path)) / f"{key}{suffix}"  # JAX's path may be an etils one
-        if not target.exists():
+        try:  # an empty entry (a crash before its unsynced data reached the disk) is written again
+            present = target.stat().st_size > 0
+        except OSError:
+            present = False
+        if not present:
             from .io import atomic_write_bytes  # a hidden temporary file: never listed as an entry
 
             atomic_write_bytes(target, value, fsync=False)  # a cache: a lost entry is compiled again

@@ -196,3 +196,20 @@ def test_a_cache_entry_is_never_seen_half_written(tmp_path):
 def test_importing_ripjax_makes_the_cache_atomic_whenever_jax_loads(order):
     p = _python(f"{order}\nfrom jax._src.lru_cache import LRUCache\nprint(getattr(LRUCache.put, '_ripjax_atomic', False))")
     assert p.returncode == 0 and p.stdout.strip() == "True", p.stderr
+
+
+def test_an_empty_cache_entry_is_written_again(tmp_path):
+    """Entries are written without fsync: a power cut can leave an empty file under an
+    entry's name. JAX then fails to read it and compiles again; the new put must replace
+    it (an existing non-empty entry is kept as it is)."""
+    from jax._src.lru_cache import LRUCache
+
+    from ripjax.compile_cache import atomic_entries
+
+    assert atomic_entries()
+    cache = LRUCache(str(tmp_path), max_size=-1)
+    (tmp_path / "key0-cache").write_bytes(b"")
+    cache.put("key0", b"compiled")
+    assert cache.get("key0") == b"compiled"
+    cache.put("key0", b"other")  # a whole entry is not rewritten
+    assert cache.get("key0") == b"compiled"
