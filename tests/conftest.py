@@ -26,7 +26,14 @@ its memory. So:
   (another module that needs one loads it from the cache above), the device runner's
   (``ripjax.parallel``) with them, and the C heap's free
   pages are handed back to the system (``malloc_trim``), so that the memory of one module's
-  compilations does not stay with the process for the rest of the session.
+  compilations does not stay with the process for the rest of the session;
+- at most 2 glibc malloc arenas per process (``MALLOC_ARENA_MAX=2`` for the xdist workers
+  and every subprocess, ``mallopt`` for this process). XLA compiles on a pool of threads,
+  and glibc gives each thread that finds the heap busy an arena of its own (up to 8 per
+  core), whose free pages stay scattered between live blocks. Measured on the 2 cores
+  (2026-12-22), ``tests/test_tuning_grad.py`` serially: peak RSS 1 068 and 1 112 MB with
+  glibc's default, 895 and 895 MB with 2 arenas, in 65.8 / 65.1 vs 68.2 / 64.3 s
+  (interleaved runs); one arena: 884 MB but slower.
 """
 
 import ctypes
@@ -58,10 +65,12 @@ def pytest_sessionfinish(session, exitstatus):
         shutil.rmtree(_CACHE, ignore_errors=True)
 
 
+os.environ.setdefault("MALLOC_ARENA_MAX", "2")  # read by glibc at start: the workers and subprocesses
 try:
     _LIBC = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
     _malloc_trim = _LIBC.malloc_trim
-except (OSError, AttributeError):  # not glibc
+    _LIBC.mallopt(-8, int(os.environ["MALLOC_ARENA_MAX"]))  # M_ARENA_MAX, for this process (started without it)
+except (OSError, AttributeError, ValueError):  # not glibc
     _malloc_trim = None
 
 
