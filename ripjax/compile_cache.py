@@ -113,9 +113,8 @@ def atomic_entries() -> bool:
     (JAX's default; with a size limit JAX locks the folder itself). An entry already there
     is kept, unless it is empty: entries are not synced to disk, so a power cut can leave
     an empty file, which JAX warns about at each read and would otherwise never replace.
-    Idempotent; ``False``
-    where JAX's cache internals are not the expected ones (nothing is changed then).
-    Imports JAX's cache module, so only once JAX is loaded."""
+    Idempotent; ``False`` where JAX's cache internals are not the expected ones (nothing
+    is changed then). Imports JAX's cache module, so only once JAX is loaded."""
     try:
         import pathlib
 
