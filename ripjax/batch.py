@@ -73,12 +73,18 @@ def _batch_axes(tree, base_ndim: Callable[[Any], int]):
     return jax.tree_util.tree_unflatten(treedef, axes), sizes
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "controller", "disturbance", "axes"))
-def _rollout_batch_jit(cfg, controller, params, gains, x0, keys, sensor, disturbance, axes):
+@functools.partial(jax.jit, static_argnames=("cfg", "controller", "disturbance", "axes", "b", "bp"))
+def _rollout_batch_jit(cfg, controller, params, gains, x0, key, sensor, disturbance, axes, b, bp):
+    """The whole batch in one program: per-rollout keys, padding from ``b`` to ``bp``, the
+    vmapped rollouts, padding dropped (op by op, outside a jit, each of those steps would be
+    a program of its own, compiled at the first call for every batch size and leaf shape)."""
+
     def one(p, g, x, k, s):
         return simulate(cfg, controller, p, g, x, k, s, disturbance)
 
-    return jax.vmap(one, in_axes=tuple(axes))(params, gains, x0, keys, sensor)
+    args = pad_batch(tuple(axes), b, bp, params, gains, x0, batch_keys(key, b), sensor)
+    res = jax.vmap(one, in_axes=tuple(axes))(*args)
+    return res if bp == b else jax.tree_util.tree_map(lambda v: v[:b], res)
 
 
 def rollout_batch(
@@ -107,11 +113,10 @@ def rollout_batch(
     dropped from the results), so that any batch size compiles to vector code.
     Floating gains and sensor leaves run in the dtype of ``x0``, as in :func:`~ripjax.engine.rollout`.
     """
-    axes, b, args = prepare_batch(params, gains, x0, sensor, gains_base, key, cfg, "rollout_batch")
-    bp = -(-b // ALIGN) * ALIGN  # padded with copies of the last rollout, dropped below
-    params, gains, x0, keys, sensor = pad_batch(axes, b, bp, *args)
-    res = _rollout_batch_jit(cfg, controller, params, gains, x0, keys, sensor, disturbance, AxesKey(axes))
-    return res if bp == b else jax.tree_util.tree_map(lambda v: v[:b], res)
+    axes, b, x0 = _checked_axes(params, gains, x0, sensor, gains_base, cfg, "rollout_batch")
+    bp = -(-b // ALIGN) * ALIGN  # padded with copies of the last rollout, dropped in the program
+    return _rollout_batch_jit(cfg, controller, params, gains, x0, default_key(key), sensor, disturbance,
+                              AxesKey(axes), b, bp)  # fmt: skip
 
 
 def resolve_batch(params, gains, x0, sensor, gains_base, who: str):
@@ -143,10 +148,16 @@ def prepare_batch(params, gains, x0, sensor, gains_base, key, cfg: RolloutConfig
     gains, x0, keys, sensor))`` with ``axes`` of :func:`resolve_batch` (the keys: batched),
     ``x0`` as an array, per-rollout keys :func:`batch_keys`; refuses a plant delay longer
     than the controller sample (:func:`ripjax.engine.check_delay`)."""
+    axes, b, x0 = _checked_axes(params, gains, x0, sensor, gains_base, cfg, who)
+    return axes, b, (params, gains, x0, batch_keys(key, b), sensor)
+
+
+def _checked_axes(params, gains, x0, sensor, gains_base, cfg: RolloutConfig, who: str):
+    """:func:`prepare_batch` without the keys: ``(axes, B, x0)``, ``x0`` as an array."""
     x0 = jnp.asarray(x0)
     check_delay(params, cfg)
     (p_ax, g_ax, x_ax, s_ax), b = resolve_batch(params, gains, x0, sensor, gains_base, who)
-    return (p_ax, g_ax, x_ax, 0, s_ax), b, (params, gains, x0, batch_keys(key, b), sensor)
+    return (p_ax, g_ax, x_ax, 0, s_ax), b, x0
 
 
 def batch_keys(key, b: int):
