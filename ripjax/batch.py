@@ -153,8 +153,9 @@ def prepare_batch(params, gains, x0, sensor, gains_base, key, cfg: RolloutConfig
 
 
 def _checked_axes(params, gains, x0, sensor, gains_base, cfg: RolloutConfig, who: str):
-    """:func:`prepare_batch` without the keys: ``(axes, B, x0)``, ``x0`` as an array."""
-    x0 = jnp.asarray(x0)
+    """:func:`prepare_batch` without the keys: ``(axes, B, x0)``, ``x0`` as an array (a JAX
+    array or tracer as given, else NumPy: ``jnp.asarray`` would compile a program per shape)."""
+    x0 = x0 if isinstance(x0, jax.Array) else np.asarray(x0)
     check_delay(params, cfg)
     (p_ax, g_ax, x_ax, s_ax), b = resolve_batch(params, gains, x0, sensor, gains_base, who)
     return (p_ax, g_ax, x_ax, 0, s_ax), b, x0

@@ -169,6 +169,25 @@ def test_second_call_does_not_recompile(qube2):
     assert _rollout_jit._cache_size() == n
 
 
+def test_a_batch_at_new_shapes_compiles_one_program(qube2):
+    """rollout_batch's keys, padding and unpadding run inside its one jitted program: a
+    first call at a new batch size compiles that program and nothing else (op by op, each
+    step was a program of its own, compiled per batch size and leaf shape)."""
+    import jax.monitoring
+
+    events = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda e, d, **kw: events.append(e) if e.endswith("backend_compile_duration") else None)  # fmt: skip
+    ctrl, gains = _sine(1.0)
+    cfg = RolloutConfig(duration=0.137)
+    rollout_batch(qube2._replace(m_p=np.linspace(0.02, 0.03, 21)), ctrl, gains, np.zeros((21, 4)), cfg)  # warm-up
+    n = len(events)
+    x0 = np.zeros((13, 4))
+    x0[:, 2] = np.linspace(0.1, 0.3, 13)
+    res = rollout_batch(qube2, ctrl, gains, x0, cfg, key=jax.random.key(1))
+    assert res.x_final.shape == (13, 4) and len(events) - n == 1, events[n:]
+
+
 def test_controller_sample_time_holds_the_input(qube2):
     """With ctrl_every = 5 the recorded input changes only every 5 plant steps and the
     trajectory has one sample per controller tick."""
