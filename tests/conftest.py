@@ -69,9 +69,10 @@ os.environ.setdefault("MALLOC_ARENA_MAX", "2")  # read by glibc at start: the wo
 try:
     _LIBC = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
     _malloc_trim = _LIBC.malloc_trim
+except (OSError, AttributeError):  # not glibc
+    _LIBC = _malloc_trim = None
+if _LIBC is not None and hasattr(_LIBC, "mallopt") and os.environ["MALLOC_ARENA_MAX"].isdigit():
     _LIBC.mallopt(-8, int(os.environ["MALLOC_ARENA_MAX"]))  # M_ARENA_MAX, for this process (started without it)
-except (OSError, AttributeError, ValueError):  # not glibc
-    _malloc_trim = None
 
 
 @pytest.fixture(autouse=True, scope="module")
