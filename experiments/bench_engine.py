@@ -17,6 +17,11 @@ compilation is reported apart ("compile", from JAX's compile-time events); the r
 is the best of a few further calls (the best is the least disturbed on a shared
 machine). At batch 10 000 the unsharded ``rollout_batch`` (one XLA device) is timed too.
 
+``sharded, XLA defaults``: the same rows in a child process with ``RIPJAX_XLA_FLAGS=off``
+(XLA's own CPU options, without the two of :mod:`ripjax.xla_flags` that compile the time
+loop as one kernel), run right after the rows of each loop and dtype (``--no-xla-defaults``
+skips them); their ratio is saved as ``ripjax_over_xla_defaults``.
+
 Baselines, in the same run, on the same model and timing (``_engine_baselines.py``),
 final state only (no metrics: in their favour):
 
@@ -64,6 +69,7 @@ DURATION, DT = 5.0, 1e-3
 QUICK_DURATION = 0.2
 LEVEL = 1.0  # [V] the constant open-loop input
 LOOPS = ("open", "lqg")
+XLA_DEFAULTS = "sharded, XLA defaults"  # the rows of a child process with RIPJAX_XLA_FLAGS=off
 # agreement with ripjax's final states required before a baseline is timed:
 # |x - x_ripjax| <= TOL * (1 + |x_ripjax|), over the first N_CHECK rollouts, whole horizon
 TOL = {"float64": 1e-5, "float32": 1e-4}  # float64: numba's tanh is float32-accurate (1e-7 relative)
@@ -82,6 +88,9 @@ def parse_args(argv=None):
     ap.add_argument("--duration", type=float, default=None, help=f"horizon [s] (default {DURATION}; quick {QUICK_DURATION})")
     ap.add_argument("--no-hlo", action="store_true", help="skip the optimized-HLO op counts (one more compile each)")
     ap.add_argument("--no-numba", action="store_true", help="skip the numba baseline (its compile takes ~10-60 s)")
+    ap.add_argument("--no-xla-defaults", action="store_true",
+                    help="skip the rows of ripjax with XLA's default CPU options (RIPJAX_XLA_FLAGS=off)")
+    ap.add_argument("--rows-only", type=Path, default=None, help=argparse.SUPPRESS)  # the child process of those rows
     ap.add_argument(
         "--wait-idle",
         type=float,
@@ -407,6 +416,34 @@ def ratios_to_fastest(rows):
     return out
 
 
+def ratios_to_xla_defaults(rows):
+    """ripjax (sharded) over the same rows with XLA's default CPU options, wall and cpu."""
+    off = {(r["loop"], r["dtype"], r["batch"]): r for r in rows if r["engine"] == XLA_DEFAULTS}
+    return [{"loop": r["loop"], "dtype": r["dtype"], "batch": r["batch"],
+             "wall": r["steps_per_s"] / off[k]["steps_per_s"], "cpu": r["steps_per_s_cpu"] / off[k]["steps_per_s_cpu"],
+             "compile_s": r["compile_s"], "compile_s_xla_defaults": off[k]["compile_s"]}
+            for r in rows if r["engine"] == "sharded" and (k := (r["loop"], r["dtype"], r["batch"])) in off]  # fmt: skip
+
+
+def xla_defaults_rows(loop, dt, batches, duration, n_dev, wait_idle):
+    """The sharded rows of ``loop``/``dt`` measured in a child process with XLA's default CPU options."""
+    import subprocess
+    import tempfile
+
+    from ripjax.xla_flags import defaults_env
+
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d) / "rows.json"
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--rows-only", str(out), "--loops", loop, "--dtypes", dt,
+               "--duration", repr(duration), "--devices", str(n_dev), "--wait-idle", repr(wait_idle),
+               "--batches", *map(str, batches)]  # fmt: skip
+        subprocess.run(cmd, env=defaults_env(), check=True, stdout=subprocess.DEVNULL)
+        rows = json.loads(out.read_text())
+    for r in rows:
+        r["engine"] = XLA_DEFAULTS
+    return rows
+
+
 def plot(results, path):
     import matplotlib
 
@@ -414,7 +451,8 @@ def plot(results, path):
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.6), sharey=True)
-    style = {"sharded": ("o", "-"), "numba": ("^", "--"), "numpy-cf": ("v", ":")}
+    style = {"sharded": ("o", "-"), XLA_DEFAULTS: ("s", "-."), "numba": ("^", "--"), "numpy-cf": ("v", ":")}
+    names = {"sharded": "ripjax", XLA_DEFAULTS: "ripjax, XLA defaults"}
     colors = {"float32": "C0", "float64": "C1"}
     for ax, loop in zip(axes, LOOPS):
         for eng, (mk, ls) in style.items():
@@ -423,7 +461,7 @@ def plot(results, path):
                               key=lambda r: r["batch"])  # fmt: skip
                 if rows:
                     ax.plot([r["batch"] for r in rows], [r["steps_per_s"] / 1e6 for r in rows], marker=mk, ls=ls,
-                            color=col, label=f"{'ripjax' if eng == 'sharded' else eng}, {dt}")  # fmt: skip
+                            color=col, label=f"{names.get(eng, eng)}, {dt}")  # fmt: skip
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("batch size (rollouts)")
@@ -471,8 +509,17 @@ def main(argv=None):
 
     def show(r):
         extra = f"compile {r['compile_s']:.2f} s" if "compile_s" in r else f"{r['steps_timed']} steps timed"
-        print(f"  {r['engine']:<13} {r['loop']:<4} {r['dtype']} B={r['batch']:>6}: {r['steps_per_s'] / 1e6:9.3f} M "
+        print(f"  {r['engine']:<21} {r['loop']:<4} {r['dtype']} B={r['batch']:>6}: {r['steps_per_s'] / 1e6:9.3f} M "
               f"steps/s wall, {r['steps_per_s_cpu'] / 1e6:9.3f} cpu ({extra})", flush=True)  # fmt: skip
+
+    if args.rows_only is not None:  # the child process of the XLA-defaults rows: the sharded rows alone
+        for loop in loops:
+            for dt in dtypes:
+                for b in batches:
+                    rows.append(bench_ripjax(sharded_rollout_batch, loop, b, dt, timer, budget, "sharded", duration,
+                                             args.wait_idle))  # fmt: skip
+        args.rows_only.write_text(json.dumps([{k: v for k, v in r.items() if k != "x_final"} for r in rows]))
+        return 0
 
     for loop in loops:
         for dt in dtypes:
@@ -489,6 +536,10 @@ def main(argv=None):
                                  args.wait_idle)  # fmt: skip
                 rows.append(r)
                 show(r)
+            if not args.no_xla_defaults:
+                for r in xla_defaults_rows(loop, dt, batches, duration, len(jax.devices()), args.wait_idle):
+                    rows.append(r)
+                    show(r)
     r = bench_solve_ivp(2 if args.quick else 10, 0.05 if args.quick else 1.0, args.wait_idle)
     rows.append(r)
     print(f"  solve_ivp     open float64 x{r['batch']}: {r['steps_per_s'] / 1e6:8.4f} M equiv. steps/s")
@@ -503,6 +554,7 @@ def main(argv=None):
                 hlo[f"{loop}/{dt}"] = {"error": repr(e)}
 
     ratios = ratios_to_fastest(rows)
+    vs_defaults = ratios_to_xla_defaults(rows)
     print()
     print(f"Rollout-steps per second ({duration:g} s horizon, dt = 1 ms, RK4, metrics on for ripjax).")
     print("ripjax: best of the timed runs after the first call; compile = trace + lower + XLA compile.")
@@ -510,20 +562,25 @@ def main(argv=None):
     print("(Cramer's rule, vectorized over the batch, 1 thread); numba = blocks of 64 lanes, polynomial")
     print("sin/cos, all threads. Each was checked against ripjax's final states before it was timed.")
     print("'cpu' = steps / (process CPU time / threads): the rate on an idle machine.")
-    hdr = (f"{'engine':<13} {'loop':<4} {'dtype':<8} {'batch':>7} {'wall M/s':>10} {'cpu M/s':>10} {'compile s':>9} "
+    hdr = (f"{'engine':<21} {'loop':<4} {'dtype':<8} {'batch':>7} {'wall M/s':>10} {'cpu M/s':>10} {'compile s':>9} "
            f"{'run s':>8} {'reps':>4} {'busy%':>5}")  # fmt: skip
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
         comp = "%.2f" % r["compile_s"] if "compile_s" in r else "-"
         busy = "-" if r.get("cpu_busy_before") is None else "%.0f" % (100 * r["cpu_busy_before"])
-        print(f"{r['engine']:<13} {r['loop']:<4} {r['dtype']:<8} {r['batch']:>7} {r['steps_per_s'] / 1e6:>10.3f} "
+        print(f"{r['engine']:<21} {r['loop']:<4} {r['dtype']:<8} {r['batch']:>7} {r['steps_per_s'] / 1e6:>10.3f} "
               f"{r['steps_per_s_cpu'] / 1e6:>10.3f} {comp:>9} {r['run_s_best']:>8.3f} {r.get('reps', 1):>4} {busy:>5}")  # fmt: skip
     print()
     print("ripjax (sharded) / the fastest baseline of the same loop, dtype and batch:")
     for q in ratios:
         print(f"  {q['loop']:<4} {q['dtype']} B={q['batch']:>6}: {q['ripjax_over_fastest_wall']:6.2f}x wall "
               f"(vs {q['fastest']}), {q['ripjax_over_fastest_cpu']:6.2f}x cpu (vs {q['fastest_cpu']})")  # fmt: skip
+    if vs_defaults:
+        print("ripjax (sharded) / the same with XLA's default CPU options (RIPJAX_XLA_FLAGS=off), compile s:")
+        for q in vs_defaults:
+            print(f"  {q['loop']:<4} {q['dtype']} B={q['batch']:>6}: {q['wall']:6.2f}x wall, {q['cpu']:6.2f}x cpu; "
+                  f"compile {q['compile_s']:.2f} vs {q['compile_s_xla_defaults']:.2f} s")  # fmt: skip
     for k, h in hlo.items():
         print(f"optimized HLO of the step ({k}, batch {b_h}): {h}")
     load1 = _loadavg()
@@ -557,7 +614,9 @@ def main(argv=None):
         "wait_idle_s": args.wait_idle,
         "rows": [{k: v for k, v in r.items() if k != "x_final"} for r in rows],
         "ripjax_over_fastest_baseline": ratios,
-        "hlo_step": {"batch": b_h, "note": "per scan iteration = one controller sample = ctrl_every (2) plant steps",
+        "ripjax_over_xla_defaults": vs_defaults,
+        "hlo_step": {"batch": b_h, "note": "per scan iteration = one controller sample = ctrl_every (2) plant steps; "
+                     "with time_loop_one_kernel the kernels are loops inside one kernel",
                      **hlo},
     }
     args.out.mkdir(parents=True, exist_ok=True)
@@ -578,7 +637,9 @@ def _hlo_counts(loop, b, dtype_name, duration):
 
     p, ctrl, gains, cfg, x0_fn, _ = make_loop(loop, duration)
     x0 = jnp.asarray(x0_fn(b, np.dtype(dtype_name)))
-    return hlo_step_counts(parallel.compiled_text(p, ctrl, gains, x0, cfg))
+    text = parallel.compiled_text(p, ctrl, gains, x0, cfg)
+    # ripjax.xla_flags: the time loop compiled as one kernel (its fusions are loops inside it)
+    return hlo_step_counts(text) | {"time_loop_one_kernel": "xla_cpu_small_call" in text}
 
 
 if __name__ == "__main__":

@@ -2,7 +2,9 @@
 
 Importing ripjax turns on JAX's float64 support (``jax_enable_x64``): linear analysis and
 gain design need it, and rollouts then run in the precision of their initial state
-(pass a ``float32`` ``x0`` for fast float32 batches).
+(pass a ``float32`` ``x0`` for fast float32 batches). Before JAX's first computation it
+also adds two XLA options for CPU to ``XLA_FLAGS``, which compile a rollout's time loop
+as one kernel (:mod:`ripjax.xla_flags`; ``RIPJAX_XLA_FLAGS=off`` leaves them out).
 
 Conventions: state ``x = (theta, theta_dot, alpha, alpha_dot)`` [rad, rad/s], ``alpha = 0``
 hanging down, ``alpha = pi`` upright; input: motor voltage [V], clipped to ``+-V_max``.
@@ -43,15 +45,28 @@ def _atomic_cache_entries() -> None:
         pass
 
 
+def _xla_flags(started=None) -> None:
+    """ripjax's XLA options for CPU added to ``XLA_FLAGS`` (:func:`ripjax.xla_flags.apply`)."""
+    try:
+        from .xla_flags import apply
+
+        apply(started=started)
+    except Exception:  # never a reason for an import to fail
+        pass
+
+
 def _enable_x64_when_jax_loads() -> None:
     """``jax_enable_x64`` on, now if JAX is loaded, else right after it is first imported.
 
     A one-shot import hook wraps JAX's module loader: JAX's config then holds float64
     before any ripjax (or user) code can create an array, exactly as an eager
     ``jax.config.update`` at ``import ripjax`` did, without importing JAX here. The
-    persistent cache's entries are made atomic at the same moment (:func:`_atomic_cache_entries`).
+    persistent cache's entries are made atomic at the same moment (:func:`_atomic_cache_entries`),
+    and ripjax's XLA options for CPU join ``XLA_FLAGS`` just before (:mod:`ripjax.xla_flags`:
+    JAX reads them when it creates its backend).
     """
     if "jax" in _sys.modules:
+        _xla_flags()  # before JAX's first computation, or not at all
         _sys.modules["jax"].config.update("jax_enable_x64", True)
         _atomic_cache_entries()
         return
@@ -68,6 +83,7 @@ def _enable_x64_when_jax_loads() -> None:
             exec_module = spec.loader.exec_module
 
             def exec_then_enable(module):
+                _xla_flags(started=False)  # JAX is being imported: no backend yet
                 exec_module(module)
                 module.config.update("jax_enable_x64", True)
                 _atomic_cache_entries()

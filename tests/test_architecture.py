@@ -22,7 +22,7 @@ PACKAGES = ("ripjax", "tuning")
 # docs/architecture.md, lowest layer first. An entry is a module or package (with its
 # submodules); ``ripjax`` is the package face alone. Modules not listed are not checked.
 LAYERS = [
-    ("ripjax.io",),
+    ("ripjax.io", "ripjax.xla_flags"),
     ("ripjax.compile_cache", "ripjax.params", "ripjax.fastmath", "ripjax.sensors", "ripjax.data"),
     ("ripjax.dynamics", "ripjax.reference", "ripjax.distributions"),
     ("ripjax.integrate", "ripjax.linear", "ripjax.riccati", "ripjax.viz"),

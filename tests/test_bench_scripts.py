@@ -62,6 +62,12 @@ def test_bench_engine_quick(tmp_path):
     assert q["loop"] == "open" and q["fastest"] == "numpy-cf" and q["ripjax_over_fastest_wall"] > 0
     base = [r for r in res["rows"] if r["engine"] == "numpy-cf"]
     assert base and all(r["max_rel_err_vs_ripjax"] <= res["config"]["tolerance_vs_ripjax"]["float64"] for r in base)
+    # the same row in a child process with XLA's default CPU options (RIPJAX_XLA_FLAGS=off), and its ratio
+    (off,) = [r for r in res["rows"] if r["engine"] == "sharded, XLA defaults"]
+    assert (off["loop"], off["dtype"], off["batch"], off["diverged"]) == ("open", "float64", QUICK_BATCH, 0)
+    (v,) = res["ripjax_over_xla_defaults"]
+    sharded = next(r for r in res["rows"] if r["engine"] == "sharded")
+    assert v["wall"] == pytest.approx(sharded["steps_per_s"] / off["steps_per_s"])
 
 
 def test_bench_gpu_quick(tmp_path):

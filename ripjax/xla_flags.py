@@ -1,0 +1,122 @@
+"""The XLA options ripjax adds for CPU: a time loop compiled as one kernel.
+
+XLA's CPU runtime runs a program as a sequence of kernels ("thunks"), one per fusion.
+A rollout's ``lax.scan`` step is about 70 of them per controller sample, so at small
+batches (one rollout, a tuner's population of 30) a step costs what those dispatches
+cost, not what its arithmetic does. XLA can instead compile a whole ``while`` loop,
+body and all, into one function (its "small while loop" hoisting into a ``call``
+tagged ``xla_cpu_small_call``), but by default only loops that touch under 1 kB per
+iteration, and never a loop holding a YNNPACK fusion (the ones XLA makes of the
+Kalman filter's and the LQR's small matrix products once a batch has 8 rollouts or
+more). :func:`with_loop_kernels` adds the two options that lift both limits::
+
+    --xla_cpu_experimental_ynn_fusion_type=            (no YNNPACK fusions)
+    --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=2000000000
+
+What they do to speed is measured side by side in ``experiments/bench_engine.py``
+(``--xla-flags-off`` adds the rows without them) and ``docs/speed.md``: small batches
+(one rollout, a tuner's population) run several times faster; large ones do not
+change. Float64 rollouts are bitwise the same with and without them; float32 ones
+differ by round-off (the loop's kernel comes from XLA's other code generator), which
+``tests/test_xla_flags.py`` bounds.
+
+XLA reads ``XLA_FLAGS`` once, when JAX creates its backend. So ``import ripjax`` adds
+the options to ``os.environ["XLA_FLAGS"]`` (:func:`apply`) if that has not happened yet,
+and the whole process (and any child process) gets them; imported after the first JAX
+computation, ripjax changes nothing. Options already in ``XLA_FLAGS`` are the user's and
+stay as they are; ``RIPJAX_XLA_FLAGS=off`` makes ripjax add nothing. Only jaxlib releases
+whose flag parser is known to accept the two names get them (:data:`JAXLIB`): XLA aborts
+the process at an unknown flag.
+
+Standard library only, no JAX import.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+
+__all__ = ["OFF_ENV", "JAXLIB", "LOOP_BYTES", "with_loop_kernels", "apply", "backend_started", "defaults_env"]
+
+OFF_ENV = "RIPJAX_XLA_FLAGS"  # "off": ripjax adds nothing to XLA_FLAGS
+JAXLIB = ((0, 10), (0, 11))  # [from, to): jaxlib releases whose XLA_FLAGS parser knows both options
+LOOP_BYTES = 2_000_000_000  # bytes per iteration below which XLA compiles a while loop as one kernel
+_YNN = "--xla_cpu_experimental_ynn_fusion_type"
+_EXTRA = "--xla_backend_extra_options"
+_THRESHOLD = "xla_cpu_small_while_loop_byte_threshold"
+_USER: dict = {}  # "XLA_FLAGS": the value before apply() changed os.environ (None: unset)
+
+
+def with_loop_kernels(flags: str) -> str:
+    """``flags`` (an ``XLA_FLAGS`` value) with the two options of the module docstring
+    added where absent: no YNNPACK fusions unless ``flags`` chooses its own, and the
+    while-loop threshold added to an ``--xla_backend_extra_options`` of ``flags`` (its
+    other entries kept) unless that already sets it. Idempotent."""
+    out = flags.strip()
+    if not re.search(rf"(^|\s){_YNN}(=|\s|$)", out):
+        out = f"{out} {_YNN}=".strip()
+    m = None
+    for m in re.finditer(rf"(^|\s){_EXTRA}=(\S*)", out):
+        pass  # the last one is the one XLA uses
+    if m is None:
+        return f"{out} {_EXTRA}={_THRESHOLD}={LOOP_BYTES}".strip()
+    entries = [e for e in m.group(2).split(",") if e]
+    if any(e.split("=", 1)[0] == _THRESHOLD for e in entries):
+        return out
+    value = ",".join(entries + [f"{_THRESHOLD}={LOOP_BYTES}"])
+    return out[: m.start(2)] + value + out[m.end(2):]
+
+
+def backend_started() -> bool:
+    """Whether JAX has created its backends (after which ``XLA_FLAGS`` is not read again)."""
+    if "jax" not in sys.modules:
+        return False
+    try:
+        from jax._src import xla_bridge
+
+        return bool(xla_bridge.backends_are_initialized())
+    except Exception:  # private API moved: be conservative
+        return True
+
+
+def _jaxlib_version() -> tuple[int, ...] | None:
+    try:
+        from importlib.metadata import version
+
+        return tuple(int(p) for p in re.findall(r"\d+", version("jaxlib"))[:2])
+    except Exception:
+        return None
+
+
+def apply(environ=None, *, jaxlib_version=None, started=None) -> bool:
+    """Add the options to ``environ["XLA_FLAGS"]`` (default ``os.environ``) unless
+    ``RIPJAX_XLA_FLAGS`` is ``off``, the jaxlib (``jaxlib_version``, default the installed
+    one) is outside :data:`JAXLIB`, or JAX's backend has started (``started``, default
+    :func:`backend_started`). Returns whether it added them (or found them there)."""
+    env = os.environ if environ is None else environ
+    if env.get(OFF_ENV, "").strip().lower() in ("off", "0", "no", "false"):
+        return False
+    v = _jaxlib_version() if jaxlib_version is None else tuple(jaxlib_version)
+    if v is None or not (JAXLIB[0] <= v[:2] < JAXLIB[1]):
+        return False
+    if backend_started() if started is None else started:
+        return False
+    if env is os.environ:
+        _USER.setdefault("XLA_FLAGS", env.get("XLA_FLAGS"))
+    env["XLA_FLAGS"] = with_loop_kernels(env.get("XLA_FLAGS", ""))
+    return True
+
+
+def defaults_env(environ=None) -> dict:
+    """A copy of ``environ`` (default ``os.environ``) for a child process that runs with
+    XLA's defaults: ``RIPJAX_XLA_FLAGS=off`` and ``XLA_FLAGS`` as it was before
+    :func:`apply` changed it (for benchmarks that compare the two)."""
+    env = dict(os.environ if environ is None else environ)
+    env[OFF_ENV] = "off"
+    if environ is None and "XLA_FLAGS" in _USER:
+        if _USER["XLA_FLAGS"] is None:
+            env.pop("XLA_FLAGS", None)
+        else:
+            env["XLA_FLAGS"] = _USER["XLA_FLAGS"]
+    return env
