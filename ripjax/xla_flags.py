@@ -1,28 +1,30 @@
 """The XLA options ripjax adds for CPU: a time loop compiled as one kernel.
 
 XLA's CPU runtime runs a program as a sequence of kernels ("thunks"), one per fusion.
-A rollout's ``lax.scan`` step is about 70 of them per controller sample, so at small
+A rollout's ``lax.scan`` step is dozens of them per controller sample, so at small
 batches (one rollout, a tuner's population of 30) a step costs what those dispatches
 cost, not what its arithmetic does. XLA can instead compile a whole ``while`` loop,
 body and all, into one function (its "small while loop" hoisting into a ``call``
 tagged ``xla_cpu_small_call``), but by default only loops that touch under 1 kB per
 iteration, and never a loop holding a YNNPACK fusion (the ones XLA makes of the
-Kalman filter's and the LQR's small matrix products once a batch has 8 rollouts or
-more). :func:`with_loop_kernels` adds the two options that lift both limits::
+Kalman filter's and the LQR's small matrix products once a batch has a few rollouts). :func:`with_loop_kernels` adds the two options that lift both limits::
 
     --xla_cpu_experimental_ynn_fusion_type=            (no YNNPACK fusions)
     --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=2000000000
 
-What they do to speed is measured side by side in ``experiments/bench_engine.py``
-(``--xla-flags-off`` adds the rows without them) and ``docs/speed.md``: small batches
-(one rollout, a tuner's population) run several times faster; large ones do not
-change. Float64 rollouts are bitwise the same with and without them; float32 ones
-differ by round-off (the loop's kernel comes from XLA's other code generator), which
+What they do to speed is measured side by side by ``experiments/bench_engine.py`` (its
+``sharded, XLA defaults`` rows run without them; ``docs/speed.md``): small batches (one
+rollout, a tuner's population) run faster, up to about twice; large ones about the same.
+The loop's one kernel runs on one core: a large batch on a single XLA device loses XLA's
+intra-op threads (one device per core, :mod:`ripjax.parallel`, is the fast path).
+Float64 rollouts are bitwise the same with and without them; float32 ones differ by
+round-off (the loop's kernel comes from XLA's other code generator), which
 ``tests/test_xla_flags.py`` bounds.
 
-XLA reads ``XLA_FLAGS`` once, when JAX creates its backend. So ``import ripjax`` adds
-the options to ``os.environ["XLA_FLAGS"]`` (:func:`apply`) if that has not happened yet,
-and the whole process (and any child process) gets them; imported after the first JAX
+XLA reads ``XLA_FLAGS`` once, when JAX creates its backend. So ripjax adds the options to
+``os.environ["XLA_FLAGS"]`` (:func:`apply`) at the first ``import jax`` after ``import
+ripjax`` (at ``import ripjax`` where JAX is imported already and has no backend yet), and
+the whole process (and any child process) gets them; imported after the first JAX
 computation, ripjax changes nothing. Options already in ``XLA_FLAGS`` are the user's and
 stay as they are; ``RIPJAX_XLA_FLAGS=off`` makes ripjax add nothing. Only jaxlib releases
 whose flag parser is known to accept the two names get them (:data:`JAXLIB`): XLA aborts
@@ -37,7 +39,8 @@ import os
 import re
 import sys
 
-__all__ = ["OFF_ENV", "JAXLIB", "LOOP_BYTES", "with_loop_kernels", "apply", "backend_started", "defaults_env"]
+__all__ = ["OFF_ENV", "JAXLIB", "LOOP_BYTES", "with_loop_kernels", "without_loop_kernels", "apply", "backend_started",
+           "defaults_env"]
 
 OFF_ENV = "RIPJAX_XLA_FLAGS"  # "off": ripjax adds nothing to XLA_FLAGS
 JAXLIB = ((0, 10), (0, 11))  # [from, to): jaxlib releases whose XLA_FLAGS parser knows both options
@@ -45,7 +48,6 @@ LOOP_BYTES = 2_000_000_000  # bytes per iteration below which XLA compiles a whi
 _YNN = "--xla_cpu_experimental_ynn_fusion_type"
 _EXTRA = "--xla_backend_extra_options"
 _THRESHOLD = "xla_cpu_small_while_loop_byte_threshold"
-_USER: dict = {}  # "XLA_FLAGS": the value before apply() changed os.environ (None: unset)
 
 
 def with_loop_kernels(flags: str) -> str:
@@ -66,6 +68,20 @@ def with_loop_kernels(flags: str) -> str:
         return out
     value = ",".join(entries + [f"{_THRESHOLD}={LOOP_BYTES}"])
     return out[: m.start(2)] + value + out[m.end(2):]
+
+
+def without_loop_kernels(flags: str) -> str:
+    """``flags`` without the two options exactly as :func:`with_loop_kernels` adds them
+    (the inverse where ``flags`` held neither; a value of the user's own is kept)."""
+    out = re.sub(rf"(^|\s){_YNN}=(?=\s|$)", " ", flags)
+    ours = f"{_THRESHOLD}={LOOP_BYTES}"
+
+    def drop(m):
+        entries = [e for e in m.group(2).split(",") if e and e != ours]
+        return f"{m.group(1)}{_EXTRA}={','.join(entries)}" if entries else m.group(1)
+
+    out = re.sub(rf"(^|\s){_EXTRA}=(\S*)", drop, out)
+    return " ".join(out.split())
 
 
 def backend_started() -> bool:
@@ -102,21 +118,25 @@ def apply(environ=None, *, jaxlib_version=None, started=None) -> bool:
         return False
     if backend_started() if started is None else started:
         return False
-    if env is os.environ:
-        _USER.setdefault("XLA_FLAGS", env.get("XLA_FLAGS"))
     env["XLA_FLAGS"] = with_loop_kernels(env.get("XLA_FLAGS", ""))
     return True
 
 
-def defaults_env(environ=None) -> dict:
-    """A copy of ``environ`` (default ``os.environ``) for a child process that runs with
-    XLA's defaults: ``RIPJAX_XLA_FLAGS=off`` and ``XLA_FLAGS`` as it was before
-    :func:`apply` changed it (for benchmarks that compare the two)."""
+def defaults_env(environ=None, *, off: bool = True) -> dict:
+    """A copy of ``environ`` (default ``os.environ``) for a child process, with ripjax's
+    options taken out of ``XLA_FLAGS`` (:func:`without_loop_kernels`; an inherited copy
+    included) and, with ``off``, ``RIPJAX_XLA_FLAGS=off`` so that its ripjax adds none:
+    XLA's defaults, for benchmarks that compare the two. ``off=False``: the environment
+    of a user who never imported ripjax (a child's ripjax adds them itself)."""
     env = dict(os.environ if environ is None else environ)
-    env[OFF_ENV] = "off"
-    if environ is None and "XLA_FLAGS" in _USER:
-        if _USER["XLA_FLAGS"] is None:
-            env.pop("XLA_FLAGS", None)
+    if env.get("XLA_FLAGS") is not None:
+        flags = without_loop_kernels(env["XLA_FLAGS"])
+        if flags:
+            env["XLA_FLAGS"] = flags
         else:
-            env["XLA_FLAGS"] = _USER["XLA_FLAGS"]
+            env.pop("XLA_FLAGS")
+    if off:
+        env[OFF_ENV] = "off"
+    else:
+        env.pop(OFF_ENV, None)
     return env

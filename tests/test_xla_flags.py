@@ -48,6 +48,16 @@ def test_apply_respects_the_opt_out_the_jaxlib_window_and_a_started_backend():
     assert child[xf.OFF_ENV] == "off" and child["XLA_FLAGS"] == "x"
 
 
+@pytest.mark.parametrize("flags", ["", "--xla_force_host_platform_device_count=2", "--xla_backend_extra_options=a=1",
+                                   "--xla_cpu_experimental_ynn_fusion_type=dot --xla_backend_extra_options=a=1,b=2"])
+def test_a_child_gets_xla_flags_without_ripjax_options(flags):
+    """The inverse of with_loop_kernels: a child's XLA_FLAGS as the user set them, even
+    when the parent inherited ripjax's options from its own parent."""
+    assert xf.without_loop_kernels(xf.with_loop_kernels(flags)) == " ".join(flags.split())
+    env = xf.defaults_env({"XLA_FLAGS": xf.with_loop_kernels(flags), xf.OFF_ENV: "off"}, off=False)
+    assert env.get("XLA_FLAGS", "") == flags and xf.OFF_ENV not in env
+
+
 # One LQG batch (8+ rollouts, so that XLA would make YNNPACK fusions of the filter's
 # matrix products) and one swing-up, float32 and float64; run here and in a process with
 # XLA's defaults. Prints JSON: the metrics and whether the loop compiled to one kernel.
@@ -90,8 +100,7 @@ def _run(env):
 @pytest.fixture(scope="module")
 def both():
     # a process that imports ripjax first gets the options; one with RIPJAX_XLA_FLAGS=off gets XLA's defaults
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", xf.OFF_ENV)}
-    return _run(env), _run(xf.defaults_env(env))
+    return _run(xf.defaults_env(off=False)), _run(xf.defaults_env())
 
 
 @pytest.mark.skipif(not xf.JAXLIB[0] <= tuple(int(v) for v in __import__("jaxlib").__version__.split(".")[:2])
