@@ -18,7 +18,7 @@ is the best of a few further calls (the best is the least disturbed on a shared
 machine). At batch 10 000 the unsharded ``rollout_batch`` (one XLA device) is timed too.
 
 ``sharded, XLA defaults``: the same rows in a child process with ``RIPJAX_XLA_FLAGS=off``
-(XLA's own CPU options, without the two of :mod:`ripjax.xla_flags` that compile the time
+(XLA's own CPU options, without those of :mod:`ripjax.xla_flags` that compile the time
 loop as one kernel), run right after the rows of each loop and dtype (``--no-xla-defaults``
 skips them); their ratio is saved as ``ripjax_over_xla_defaults``.
 

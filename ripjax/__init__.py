@@ -3,8 +3,8 @@
 Importing ripjax turns on JAX's float64 support (``jax_enable_x64``): linear analysis and
 gain design need it, and rollouts then run in the precision of their initial state
 (pass a ``float32`` ``x0`` for fast float32 batches). Before JAX's first computation it
-also adds two XLA options for CPU to ``XLA_FLAGS``, which compile a rollout's time loop
-as one kernel (:mod:`ripjax.xla_flags`; ``RIPJAX_XLA_FLAGS=off`` leaves them out).
+also adds XLA options for CPU to ``XLA_FLAGS``, which compile a rollout's time loop as
+one kernel (:mod:`ripjax.xla_flags`; ``RIPJAX_XLA_FLAGS=off`` leaves them out).
 
 Conventions: state ``x = (theta, theta_dot, alpha, alpha_dot)`` [rad, rad/s], ``alpha = 0``
 hanging down, ``alpha = pi`` upright; input: motor voltage [V], clipped to ``+-V_max``.

@@ -1,4 +1,5 @@
-"""The XLA options ripjax adds for CPU: a time loop compiled as one kernel.
+"""The XLA options ripjax adds for CPU: a time loop compiled as one kernel, and every
+kernel from one code generator.
 
 XLA's CPU runtime runs a program as a sequence of kernels ("thunks"), one per fusion.
 A rollout's ``lax.scan`` step is dozens of them per controller sample, so at small
@@ -7,19 +8,25 @@ cost, not what its arithmetic does. XLA can instead compile a whole ``while`` lo
 body and all, into one function (its "small while loop" hoisting into a ``call``
 tagged ``xla_cpu_small_call``), but by default only loops that touch under 1 kB per
 iteration, and never a loop holding a YNNPACK fusion (the ones XLA makes of the
-Kalman filter's and the LQR's small matrix products once a batch has a few rollouts). :func:`with_loop_kernels` adds the two options that lift both limits::
+Kalman filter's and the LQR's small matrix products once a batch has a few rollouts).
+:func:`with_loop_kernels` adds the two options that lift both limits, and a third::
 
     --xla_cpu_experimental_ynn_fusion_type=            (no YNNPACK fusions)
     --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=2000000000
+    --xla_cpu_use_fusion_emitters=false
 
-What they do to speed is measured side by side by ``experiments/bench_engine.py`` (its
-``sharded, XLA defaults`` rows run without them; ``docs/speed.md``): small batches (one
-rollout, a tuner's population) run faster, up to about twice; large ones about the same.
-The loop's one kernel runs on one core: a large batch on a single XLA device loses XLA's
-intra-op threads (one device per core, :mod:`ripjax.parallel`, is the fast path).
-Float64 rollouts are bitwise the same with and without them; float32 ones differ by
-round-off (the loop's kernel comes from XLA's other code generator), which
-``tests/test_xla_flags.py`` bounds.
+A loop's one kernel comes from XLA's classic code generator (the elemental IR emitter),
+not from its newer fusion emitters; the third option has the kernels outside the loops
+come from the classic one too. They compile faster, and round as the loops' code does.
+
+What the options do to speed is measured side by side by ``experiments/bench_engine.py``
+(its ``sharded, XLA defaults`` rows run without them) and ``experiments/bench_latency.py``
+(``docs/speed.md``): small batches (one rollout, a tuner's population) run faster, up to
+about twice; large ones about the same; commands compile less. The loop's one kernel
+runs on one core: a large batch on a single XLA device loses XLA's intra-op threads (one
+device per core, :mod:`ripjax.parallel`, is the fast path). Float64 rollouts are bitwise
+the same with and without them; float32 ones differ by round-off (another code
+generator), which ``tests/test_xla_flags.py`` bounds.
 
 XLA reads ``XLA_FLAGS`` once, when JAX creates its backend. So ripjax adds the options to
 ``os.environ["XLA_FLAGS"]`` (:func:`apply`) at the first ``import jax`` after ``import
@@ -27,8 +34,8 @@ ripjax`` (at ``import ripjax`` where JAX is imported already and has no backend 
 the whole process (and any child process) gets them; imported after the first JAX
 computation, ripjax changes nothing. Options already in ``XLA_FLAGS`` are the user's and
 stay as they are; ``RIPJAX_XLA_FLAGS=off`` makes ripjax add nothing. Only jaxlib releases
-whose flag parser is known to accept the two names get them (:data:`JAXLIB`): XLA aborts
-the process at an unknown flag.
+whose flag parser is known to accept the names get them (:data:`JAXLIB`): XLA aborts the
+process at an unknown flag.
 
 Standard library only, no JAX import.
 """
@@ -39,25 +46,27 @@ import os
 import re
 import sys
 
-__all__ = ["OFF_ENV", "JAXLIB", "LOOP_BYTES", "with_loop_kernels", "without_loop_kernels", "apply", "backend_started",
-           "defaults_env"]
+__all__ = ["OFF_ENV", "JAXLIB", "LOOP_BYTES", "FLAGS", "with_loop_kernels", "without_loop_kernels", "apply",
+           "backend_started", "defaults_env"]  # fmt: skip
 
 OFF_ENV = "RIPJAX_XLA_FLAGS"  # "off": ripjax adds nothing to XLA_FLAGS
-JAXLIB = ((0, 10), (0, 11))  # [from, to): jaxlib releases whose XLA_FLAGS parser knows both options
+JAXLIB = ((0, 10), (0, 11))  # [from, to): jaxlib releases whose XLA_FLAGS parser knows the options
 LOOP_BYTES = 2_000_000_000  # bytes per iteration below which XLA compiles a while loop as one kernel
-_YNN = "--xla_cpu_experimental_ynn_fusion_type"
+# flag -> ripjax's value (a flag already in XLA_FLAGS, with any value, is left as it is)
+FLAGS = {"--xla_cpu_experimental_ynn_fusion_type": "", "--xla_cpu_use_fusion_emitters": "false"}
 _EXTRA = "--xla_backend_extra_options"
 _THRESHOLD = "xla_cpu_small_while_loop_byte_threshold"
 
 
 def with_loop_kernels(flags: str) -> str:
-    """``flags`` (an ``XLA_FLAGS`` value) with the two options of the module docstring
-    added where absent: no YNNPACK fusions unless ``flags`` chooses its own, and the
-    while-loop threshold added to an ``--xla_backend_extra_options`` of ``flags`` (its
-    other entries kept) unless that already sets it. Idempotent."""
+    """``flags`` (an ``XLA_FLAGS`` value) with the options of the module docstring added
+    where absent: each of :data:`FLAGS` unless ``flags`` sets it, and the while-loop
+    threshold added to an ``--xla_backend_extra_options`` of ``flags`` (its other entries
+    kept) unless that already sets it. Idempotent."""
     out = flags.strip()
-    if not re.search(rf"(^|\s){_YNN}(=|\s|$)", out):
-        out = f"{out} {_YNN}=".strip()
+    for flag, value in FLAGS.items():
+        if not re.search(rf"(^|\s){flag}(=|\s|$)", out):
+            out = f"{out} {flag}={value}".strip()
     m = None
     for m in re.finditer(rf"(^|\s){_EXTRA}=(\S*)", out):
         pass  # the last one is the one XLA uses
@@ -67,13 +76,15 @@ def with_loop_kernels(flags: str) -> str:
     if any(e.split("=", 1)[0] == _THRESHOLD for e in entries):
         return out
     value = ",".join(entries + [f"{_THRESHOLD}={LOOP_BYTES}"])
-    return out[: m.start(2)] + value + out[m.end(2):]
+    return out[: m.start(2)] + value + out[m.end(2) :]
 
 
 def without_loop_kernels(flags: str) -> str:
-    """``flags`` without the two options exactly as :func:`with_loop_kernels` adds them
-    (the inverse where ``flags`` held neither; a value of the user's own is kept)."""
-    out = re.sub(rf"(^|\s){_YNN}=(?=\s|$)", " ", flags)
+    """``flags`` without the options exactly as :func:`with_loop_kernels` adds them (the
+    inverse where ``flags`` held none of them; a value of the user's own is kept)."""
+    out = flags
+    for flag, value in FLAGS.items():
+        out = re.sub(rf"(^|\s){flag}={value}(?=\s|$)", " ", out)
     ours = f"{_THRESHOLD}={LOOP_BYTES}"
 
     def drop(m):

@@ -1,4 +1,4 @@
-"""ripjax.xla_flags: the two XLA options for CPU, how they join ``XLA_FLAGS``, that XLA
+"""ripjax.xla_flags: the XLA options for CPU, how they join ``XLA_FLAGS``, that XLA
 honours them (a rollout's time loop is one kernel), and what they change in results
 (float64 nothing, float32 round-off), against a process run with XLA's defaults."""
 
@@ -13,12 +13,13 @@ import pytest
 from ripjax import xla_flags as xf
 
 YNN = "--xla_cpu_experimental_ynn_fusion_type="
+FE = "--xla_cpu_use_fusion_emitters=false"
 THRESHOLD = f"xla_cpu_small_while_loop_byte_threshold={xf.LOOP_BYTES}"
 
 
 def test_the_options_join_empty_or_other_flags_once():
     out = xf.with_loop_kernels("")
-    assert out.split() == [YNN, f"--xla_backend_extra_options={THRESHOLD}"]
+    assert out.split() == [YNN, FE, f"--xla_backend_extra_options={THRESHOLD}"]
     out = xf.with_loop_kernels("--xla_force_host_platform_device_count=2")
     assert out.split()[0] == "--xla_force_host_platform_device_count=2" and YNN in out.split()
     assert xf.with_loop_kernels(out) == out  # idempotent: a child process inherits the flags
@@ -30,8 +31,8 @@ def test_a_users_own_values_are_kept():
     assert YNN not in xf.with_loop_kernels(mine).split()
     # other backend options are kept; the threshold joins the same (last) flag
     assert xf.with_loop_kernels("--xla_backend_extra_options=a=1") == (
-        f"--xla_backend_extra_options=a=1,{THRESHOLD} {YNN}")
-    own = f"{YNN} --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0"
+        f"--xla_backend_extra_options=a=1,{THRESHOLD} {YNN} {FE}")
+    own = f"{YNN} --xla_cpu_use_fusion_emitters=true --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0"
     assert xf.with_loop_kernels(own) == own
 
 
@@ -49,7 +50,8 @@ def test_apply_respects_the_opt_out_the_jaxlib_window_and_a_started_backend():
 
 
 @pytest.mark.parametrize("flags", ["", "--xla_force_host_platform_device_count=2", "--xla_backend_extra_options=a=1",
-                                   "--xla_cpu_experimental_ynn_fusion_type=dot --xla_backend_extra_options=a=1,b=2"])
+                                   "--xla_cpu_experimental_ynn_fusion_type=dot --xla_backend_extra_options=a=1,b=2",
+                                   "--xla_cpu_use_fusion_emitters=true"])
 def test_a_child_gets_xla_flags_without_ripjax_options(flags):
     """The inverse of with_loop_kernels: a child's XLA_FLAGS as the user set them, even
     when the parent inherited ripjax's options from its own parent."""
@@ -107,8 +109,8 @@ def both():
                     < xf.JAXLIB[1], reason="jaxlib outside ripjax.xla_flags.JAXLIB")  # fmt: skip
 def test_the_time_loop_is_one_kernel_and_float64_is_bitwise_the_default(both):
     on, off = both
-    assert YNN in on["XLA_FLAGS"] and THRESHOLD in on["XLA_FLAGS"]
-    assert YNN not in off["XLA_FLAGS"]
+    assert YNN in on["XLA_FLAGS"] and FE in on["XLA_FLAGS"] and THRESHOLD in on["XLA_FLAGS"]
+    assert YNN not in off["XLA_FLAGS"] and FE not in off["XLA_FLAGS"]
     assert on["one_kernel"] and not off["one_kernel"]  # fails if XLA stops honouring the options
     for name in ("lqg", "energy+lqg"):
         assert on[f"{name}/float64"] == off[f"{name}/float64"], name
