@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import os
 import re
-import sys
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
@@ -55,6 +54,7 @@ from .params import PlantParams
 from .batch import ALIGN, AxesKey, prepare_batch
 from .engine import RolloutConfig, RolloutResult, simulate
 from .sensors import Sensor
+from .xla_flags import backend_started
 
 __all__ = ["set_host_device_count", "usable_cores", "sharded_rollout_batch", "device_mesh", "compiled_text", "DeviceMap",
            "device_map", "layout", "plan"]
@@ -71,18 +71,6 @@ def usable_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _backend_started() -> bool:
-    """Whether JAX has already created its backends (after which XLA_FLAGS are ignored)."""
-    if "jax" not in sys.modules:
-        return False
-    try:
-        from jax._src import xla_bridge
-
-        return bool(xla_bridge.backends_are_initialized())
-    except Exception:  # private API moved: be conservative
-        return True
-
-
 def set_host_device_count(n: int | None = None) -> int | None:
     """Ask XLA for ``n`` CPU devices (default: one per usable core) via ``XLA_FLAGS``.
 
@@ -95,7 +83,7 @@ def set_host_device_count(n: int | None = None) -> int | None:
     ``XLA_FLAGS`` is replaced when ``n`` is given and kept when it is not. Other XLA flags
     are left untouched.
     """
-    if _backend_started():
+    if backend_started():
         warnings.warn(
             "set_host_device_count: JAX's backend is already initialized; "
             f"{_FLAG} can no longer take effect (call it before importing jax)",
