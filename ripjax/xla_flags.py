@@ -1,5 +1,5 @@
-"""The XLA options ripjax adds for CPU: a time loop compiled as one kernel, and every
-kernel from one code generator.
+"""The XLA options ripjax adds for CPU: a time loop compiled as one kernel, every kernel
+from one code generator, and LLVM's -O2.
 
 XLA's CPU runtime runs a program as a sequence of kernels ("thunks"), one per fusion.
 A rollout's ``lax.scan`` step is dozens of them per controller sample, so at small
@@ -9,24 +9,31 @@ body and all, into one function (its "small while loop" hoisting into a ``call``
 tagged ``xla_cpu_small_call``), but by default only loops that touch under 1 kB per
 iteration, and never a loop holding a YNNPACK fusion (the ones XLA makes of the
 Kalman filter's and the LQR's small matrix products once a batch has a few rollouts).
-:func:`with_loop_kernels` adds the two options that lift both limits, and a third::
+:func:`with_loop_kernels` adds the two options that lift both limits, and two more::
 
     --xla_cpu_experimental_ynn_fusion_type=            (no YNNPACK fusions)
     --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=2000000000
     --xla_cpu_use_fusion_emitters=false
+    --xla_backend_optimization_level=2
 
 A loop's one kernel comes from XLA's classic code generator (the elemental IR emitter),
 not from its newer fusion emitters; the third option has the kernels outside the loops
 come from the classic one too. They compile faster, and round as the loops' code does.
+The fourth has LLVM optimize the machine code at -O2 instead of XLA's default -O3: a
+rollout program, most of a command's compilation, compiles in about two thirds of the
+time (``bench_latency``'s ``compile`` column), and runs as fast (``bench_engine``). -O2
+and -O3 gave the same bits on batches of LQG and swing-up rollouts; a one-rollout LQG
+batch differs by round-off (float64 included).
 
 What the options do to speed is measured side by side by ``experiments/bench_engine.py``
 (its ``sharded, XLA defaults`` rows run without them) and ``experiments/bench_latency.py``
 (``docs/speed.md``): small batches (one rollout, a tuner's population) run faster, up to
 about twice; large ones about the same; commands compile less. The loop's one kernel
 runs on one core: a large batch on a single XLA device loses XLA's intra-op threads (one
-device per core, :mod:`ripjax.parallel`, is the fast path). Float64 rollouts are bitwise
-the same with and without them; float32 ones differ by round-off (another code
-generator), which ``tests/test_xla_flags.py`` bounds.
+device per core, :mod:`ripjax.parallel`, is the fast path). Float64 batches of rollouts
+are bitwise the same with and without them (a lone rollout's scalar code can differ by
+round-off, -O2); float32 ones differ by round-off (another code generator), which
+``tests/test_xla_flags.py`` bounds.
 
 XLA reads ``XLA_FLAGS`` once, when JAX creates its backend. So ripjax adds the options to
 ``os.environ["XLA_FLAGS"]`` (:func:`apply`) at the first ``import jax`` after ``import
@@ -53,7 +60,8 @@ OFF_ENV = "RIPJAX_XLA_FLAGS"  # "off": ripjax adds nothing to XLA_FLAGS
 JAXLIB = ((0, 10), (0, 11))  # [from, to): jaxlib releases whose XLA_FLAGS parser knows the options
 LOOP_BYTES = 2_000_000_000  # bytes per iteration below which XLA compiles a while loop as one kernel
 # flag -> ripjax's value (a flag already in XLA_FLAGS, with any value, is left as it is)
-FLAGS = {"--xla_cpu_experimental_ynn_fusion_type": "", "--xla_cpu_use_fusion_emitters": "false"}
+FLAGS = {"--xla_cpu_experimental_ynn_fusion_type": "", "--xla_cpu_use_fusion_emitters": "false",
+         "--xla_backend_optimization_level": "2"}
 _EXTRA = "--xla_backend_extra_options"
 _THRESHOLD = "xla_cpu_small_while_loop_byte_threshold"
 

@@ -14,12 +14,13 @@ from ripjax import xla_flags as xf
 
 YNN = "--xla_cpu_experimental_ynn_fusion_type="
 FE = "--xla_cpu_use_fusion_emitters=false"
+O2 = "--xla_backend_optimization_level=2"
 THRESHOLD = f"xla_cpu_small_while_loop_byte_threshold={xf.LOOP_BYTES}"
 
 
 def test_the_options_join_empty_or_other_flags_once():
     out = xf.with_loop_kernels("")
-    assert out.split() == [YNN, FE, f"--xla_backend_extra_options={THRESHOLD}"]
+    assert out.split() == [YNN, FE, O2, f"--xla_backend_extra_options={THRESHOLD}"]
     out = xf.with_loop_kernels("--xla_force_host_platform_device_count=2")
     assert out.split()[0] == "--xla_force_host_platform_device_count=2" and YNN in out.split()
     assert xf.with_loop_kernels(out) == out  # idempotent: a child process inherits the flags
@@ -31,8 +32,8 @@ def test_a_users_own_values_are_kept():
     assert YNN not in xf.with_loop_kernels(mine).split()
     # other backend options are kept; the threshold joins the same (last) flag
     assert xf.with_loop_kernels("--xla_backend_extra_options=a=1") == (
-        f"--xla_backend_extra_options=a=1,{THRESHOLD} {YNN} {FE}")
-    own = f"{YNN} --xla_cpu_use_fusion_emitters=true --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0"
+        f"--xla_backend_extra_options=a=1,{THRESHOLD} {YNN} {FE} {O2}")
+    own = f"{YNN} --xla_cpu_use_fusion_emitters=true --xla_backend_optimization_level=3 --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0"
     assert xf.with_loop_kernels(own) == own
 
 
@@ -51,7 +52,7 @@ def test_apply_respects_the_opt_out_the_jaxlib_window_and_a_started_backend():
 
 @pytest.mark.parametrize("flags", ["", "--xla_force_host_platform_device_count=2", "--xla_backend_extra_options=a=1",
                                    "--xla_cpu_experimental_ynn_fusion_type=dot --xla_backend_extra_options=a=1,b=2",
-                                   "--xla_cpu_use_fusion_emitters=true"])
+                                   "--xla_cpu_use_fusion_emitters=true", "--xla_backend_optimization_level=1"])
 def test_a_child_gets_xla_flags_without_ripjax_options(flags):
     """The inverse of with_loop_kernels: a child's XLA_FLAGS as the user set them, even
     when the parent inherited ripjax's options from its own parent."""
@@ -61,8 +62,9 @@ def test_a_child_gets_xla_flags_without_ripjax_options(flags):
 
 
 # One LQG batch (8+ rollouts, so that XLA would make YNNPACK fusions of the filter's
-# matrix products) and one swing-up, float32 and float64; run here and in a process with
-# XLA's defaults. Prints JSON: the metrics and whether the loop compiled to one kernel.
+# matrix products), one swing-up, float32 and float64, and a one-rollout LQG batch in
+# float64 (scalar code, where LLVM's -O2 and -O3 round differently); run here and in a
+# process with XLA's defaults. Prints JSON: the metrics and whether the loop compiled to one kernel.
 CODE = r"""
 import json, sys
 import numpy as np
@@ -82,6 +84,10 @@ for name, x_up in (("lqg", 0.2), ("energy+lqg", None)):
         m = r.metrics
         out[f"{name}/{dt}"] = {"iae_alpha": np.asarray(m.iae_alpha, np.float64).tolist(),
                                "x_final": np.asarray(r.x_final, np.float64).ravel().tolist()}
+    if name == "lqg":
+        from ripjax.engine import simulate  # one rollout, not padded to a SIMD batch as rollout_batch's are
+        r = jax.jit(lambda x: simulate(cfg, loop.controller, p, loop.gains, x, jax.random.key(0)))(x0[0])
+        out["lqg1/float64"] = {"iae_alpha": np.asarray(r.metrics.iae_alpha).tolist(), "x_final": np.asarray(r.x_final).ravel().tolist()}
 loop = build("lqg", p, preset_name="qube2")
 cfg = loop.rollout_config(1.0)
 x0 = np.tile(np.array([0.0, 0.0, np.pi + 0.1, 0.0], np.float32), (16, 1))
@@ -107,7 +113,7 @@ def both():
 
 @pytest.mark.skipif(not xf.JAXLIB[0] <= tuple(int(v) for v in __import__("jaxlib").__version__.split(".")[:2])
                     < xf.JAXLIB[1], reason="jaxlib outside ripjax.xla_flags.JAXLIB")  # fmt: skip
-def test_the_time_loop_is_one_kernel_and_float64_is_bitwise_the_default(both):
+def test_the_time_loop_is_one_kernel_and_float64_batches_are_bitwise_the_default(both):
     on, off = both
     assert YNN in on["XLA_FLAGS"] and FE in on["XLA_FLAGS"] and THRESHOLD in on["XLA_FLAGS"]
     assert YNN not in off["XLA_FLAGS"] and FE not in off["XLA_FLAGS"]
@@ -119,6 +125,11 @@ def test_the_time_loop_is_one_kernel_and_float64_is_bitwise_the_default(both):
         np.testing.assert_allclose(a, b, rtol=2e-4 if name == "lqg" else 5e-3, err_msg=name)  # measured 2.9e-5, 0
         a64 = np.asarray(on[f"{name}/float64"]["iae_alpha"])
         np.testing.assert_allclose(a, a64, rtol=1e-3 if name == "lqg" else 2e-2, err_msg=name)
+    # one rollout (scalar code): round-off of LLVM's -O2 against -O3, nothing more
+    for k in ("iae_alpha", "x_final"):
+        a, b = (np.asarray(d["lqg1/float64"][k]) for d in (on, off))
+        print("one rollout, float64, relative difference of", k, float(np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-3))))
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12, err_msg=k)
 
 
 def test_this_process_runs_with_the_options():
