@@ -247,7 +247,9 @@ class DeviceMap:
 
             def compile_all(todo):  # lowered here, compiled concurrently in the device threads (XLA compiles without the GIL)
                 low = [lower(*t) for t in todo]
-                out = list(_pool(len(low)).map(lambda lo: programs.compile_program(lo, opts), low))
+                running = _pool(len(low)).map(lambda lo: programs.compile_program(lo, opts), low)
+                programs.start_prepared()  # the programs a caller queued for later compile meanwhile (GIL free)
+                out = list(running)
                 for (d, _, _), (c, _) in zip(todo, out):
                     _COMPILED[(ck, d)] = c
                 return out

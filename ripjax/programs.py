@@ -55,6 +55,7 @@ import os
 import pickle
 import sys
 import threading
+import time
 import types
 import weakref
 from importlib import metadata, util
@@ -62,10 +63,13 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["LOAD_EVENT", "PACKAGES", "Unstable", "stable", "digest", "store_dir", "to_bytes", "from_bytes", "load", "save",
-           "compile_program", "cached_bytes", "jit", "StoredJit", "clear"]
+__all__ = ["LOAD_EVENT", "WAIT_EVENT", "PREPARE_THREAD", "PACKAGES", "Unstable", "stable", "digest", "store_dir",
+           "to_bytes", "from_bytes", "load", "save", "compile_program", "cached_bytes", "jit", "StoredJit", "clear",
+           "start_prepared"]  # fmt: skip
 
 LOAD_EVENT = "/ripjax/programs/load_duration"  # a jax.monitoring duration event: seconds of each from_bytes load
+WAIT_EVENT = "/ripjax/programs/wait_duration"  # seconds a call waited for its program to be prepared (StoredJit.prepare)
+PREPARE_THREAD = "ripjax-prepare"  # the name (prefix) of the thread StoredJit.prepare compiles in
 PACKAGES = ("ripjax", "tuning")  # whose source the key covers: functions and classes from these only
 _EXTERNAL = ("jax", "jaxlib", "numpy", "optax", "scipy")  # their versions are in the key
 _FOLDER = "ripjax-programs"
@@ -428,6 +432,7 @@ class StoredJit:
         self.jitted = jax.jit(fun, static_argnames=static)
         self.lower = self.jitted.lower
         self._compiled: dict = {}
+        self._pending: dict = {}  # key -> Future of a program being prepared (prepare)
         functools.update_wrapper(self, fun)
         _JITS.add(self)
 
@@ -435,13 +440,16 @@ class StoredJit:
         """Programs this function holds in the process (its own and ``jax.jit``'s)."""
         return len(self._compiled) + self.jitted._cache_size()
 
-    def __call__(self, *args, **kwargs):
+    def _resolve(self, args, kwargs):
+        """``(key, positional, device, dynamic)`` of a call through the store (``dynamic``:
+        the non-static arguments, in order), or ``None`` where the call is ``jax.jit``'s own
+        (see :func:`jit`)."""
         import jax
 
         c = jax.config
         if store_dir() is None or c.jax_default_device is not None or c.jax_disable_jit or c.jax_debug_nans \
                 or c.jax_debug_infs:  # jax.jit's own behaviour (op by op, NaN checks) wanted: jax.jit itself
-            return self.jitted(*args, **kwargs)
+            return None
         bound = self.signature.bind(*args, **kwargs)
         bound.apply_defaults()
         a = bound.arguments
@@ -451,17 +459,45 @@ class StoredJit:
         try:
             if any(isinstance(v, jax.core.Tracer) or (isinstance(v, jax.Array) and v.sharding.device_set != {dev})
                    for v in leaves):  # fmt: skip
-                return self.jitted(*args, **kwargs)  # inside a trace, or arrays placed elsewhere: jax.jit's own way
+                return None  # inside a trace, or arrays placed elsewhere: jax.jit's own way
             k = (tuple(a[n] for n in self.static), tree, tuple(jax.typeof(v) for v in leaves))
-            c = self._compiled.get(k)
+            hash(k)
         except TypeError:  # an unhashable static value, a leaf JAX has no type for: jax.jit reports it
+            return None
+        return k, [a[n] for n in self.signature.parameters], dev, dyn
+
+    def __call__(self, *args, **kwargs):
+        r = self._resolve(args, kwargs)
+        if r is None:
             return self.jitted(*args, **kwargs)
+        k, positional, dev, dyn = r
+        c = self._compiled.get(k)
         if c is None:
-            c = self._program(k, [a[n] for n in self.signature.parameters], dev)
+            pending = self._pending.pop(k, None)  # a prepared program: started (a Future), or only queued
+            c = None if pending is None else _wait(pending)
+            if c is None:
+                c = self._program(k, positional, dev)
             if len(self._compiled) >= _PER_FUNCTION:
                 self._compiled.pop(next(iter(self._compiled)))
             self._compiled[k] = c
         return c(*dyn)
+
+    def prepare(self, *args, **kwargs) -> bool:
+        """Queue the program for a call with these arguments, to be made ready (from the
+        store, or traced and compiled) in a background thread while this process next waits
+        for a compilation (:func:`start_prepared`, which the device runner calls while its
+        rollout program compiles): XLA compiles without the GIL, so the two share the cores.
+        The call itself then takes it (waiting for it if it is not ready yet), or, where it
+        was never started, makes it as usual. Only the arguments' trees, shapes, dtypes and
+        static values matter (NumPy arrays of zeros do). ``ripjax tune``: the GA's
+        generation while the first population's rollouts compile. ``False`` where nothing
+        was queued (the call would be ``jax.jit``'s own, or the program is there already)."""
+        r = self._resolve(args, kwargs)
+        if r is None or r[0] in self._compiled or r[0] in self._pending:
+            return False
+        self._pending[r[0]] = None  # queued: started by start_prepared
+        _QUEUED.append((self, r[:3]))
+        return True
 
     def _program(self, k, positional, dev):
         statics, tree, avals = k
@@ -495,6 +531,50 @@ def clear() -> None:
     """Drop the programs every :func:`jit` function holds in this process (not the store)."""
     for j in list(_JITS):
         j._compiled.clear()
+        j._pending.clear()
+    _QUEUED.clear()
+
+
+_PREPARE: list = []
+_QUEUED: list = []  # (StoredJit, (key, positional, device)) queued by prepare, not started yet
+
+
+def start_prepared() -> int:
+    """Start the programs queued by :meth:`StoredJit.prepare` in the background thread (in
+    the order queued); the number started. For a caller about to wait for a compilation
+    that does not need the GIL (:class:`ripjax.parallel.DeviceMap`'s compile in its device
+    threads): the idle core traces and compiles them meanwhile."""
+    n = 0
+    while _QUEUED:
+        j, (k, positional, dev) = _QUEUED.pop(0)
+        if k in j._pending and j._pending[k] is None:  # still queued (not taken by a call meanwhile)
+            j._pending[k] = _prepare_pool().submit(j._program, k, positional, dev)
+            n += 1
+    return n
+
+
+def _wait(pending):
+    """The program of a :meth:`StoredJit.prepare` future, or ``None`` where preparing it
+    failed (the caller then compiles it, and reports any error, in its own thread). The
+    wait is reported as :data:`WAIT_EVENT`: compilation time the caller did wait for."""
+    import jax
+
+    t0 = time.perf_counter()
+    try:
+        return pending.result()
+    except Exception:  # noqa: BLE001
+        return None
+    finally:
+        jax.monitoring.record_event_duration_secs(WAIT_EVENT, time.perf_counter() - t0)
+
+
+def _prepare_pool():
+    """The one background thread that :meth:`StoredJit.prepare` compiles in."""
+    if not _PREPARE:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _PREPARE.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix=PREPARE_THREAD))
+    return _PREPARE[0]
 
 
 # ---- the store -----------------------------------------------------------------------------

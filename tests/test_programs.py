@@ -225,3 +225,62 @@ def test_a_stored_jit_steps_aside_for_jaxs_debugging_modes(store):
     finally:
         jax.config.update("jax_debug_nans", False)
     assert _jacobians._compiled == {} and not list(store.glob("*.pkl"))
+
+
+def _compiles(monkeypatch):
+    """The names of the threads that compile_program runs in, in order (recorded)."""
+    import threading
+
+    seen, real = [], programs.compile_program
+
+    def recording(lowered, options=None):
+        seen.append(threading.current_thread().name)
+        return real(lowered, options)
+
+    monkeypatch.setattr(programs, "compile_program", recording)
+    return seen
+
+
+def test_a_prepared_program_compiles_once_in_the_background_with_the_calls_bits(store, monkeypatch):
+    """``StoredJit.prepare`` queues a program for arguments of a call's shapes (NumPy zeros
+    for a call's JAX arrays); :func:`programs.start_prepared` compiles it in the background
+    thread; the call takes it (no second compilation) and gets ``jax.jit``'s bits. Queued
+    but never started, the call compiles it itself."""
+    seen = _compiles(monkeypatch)
+    f = programs.jit(lambda x, n: jnp.cumsum(jnp.sin(x) * n) / (1.0 + x), static_argnames="n")
+    x = jnp.linspace(0.0, 1.0, 7)
+    assert f.prepare(np.zeros(7), n=3) and not f.prepare(np.zeros(7), n=3)  # queued once
+    assert programs.start_prepared() == 1 and programs.start_prepared() == 0
+    got = f(x, n=3)
+    assert len(seen) == 1 and seen[0].startswith(programs.PREPARE_THREAD)
+    np.testing.assert_array_equal(got, f.jitted(x, n=3))
+    assert f.prepare(np.zeros(5), 3)  # another shape, never started: the call compiles it
+    np.testing.assert_array_equal(f(x[:5], 3), f.jitted(x[:5], 3))
+    assert programs.start_prepared() == 0 and len(seen) == 2 and not seen[1].startswith(programs.PREPARE_THREAD)
+    assert not f.prepare(np.zeros(7), n=3)  # there already
+
+
+def test_a_prepared_program_that_fails_is_reported_by_the_call(store):
+    """A program whose preparation fails (here: a shape the function refuses) is compiled
+    again by the call, which raises jax.jit's own error in the caller's thread."""
+    g = programs.jit(lambda x: x.reshape(3))
+    assert g.prepare(np.zeros(4))
+    programs.start_prepared()
+    with pytest.raises(TypeError, match="reshape"):
+        g(jnp.zeros(4))
+    np.testing.assert_array_equal(g(jnp.ones(3)), np.ones(3))
+
+
+def test_the_device_runner_starts_the_prepared_programs_while_it_compiles(store, monkeypatch):
+    """A DeviceMap compiling its program starts what was queued (the idle core compiles
+    it meanwhile: ``ripjax tune``'s GA generation while the population's rollouts compile)."""
+    from ripjax import parallel
+
+    seen = _compiles(monkeypatch)
+    f = programs.jit(lambda x: jnp.tanh(x) * 2.0)
+    assert f.prepare(np.zeros(3))
+    out = parallel.device_map(lambda s, shared: s * shared, jnp.arange(16.0), jnp.asarray(0.5))
+    np.testing.assert_array_equal(out, np.arange(16.0) * 0.5)
+    assert any(t.startswith(programs.PREPARE_THREAD) for t in seen) and any(t.startswith("ripjax-device") for t in seen)
+    np.testing.assert_array_equal(f(jnp.ones(3)), f.jitted(jnp.ones(3)))
+    assert sum(t.startswith(programs.PREPARE_THREAD) for t in seen) == 1 and len(seen) == 2

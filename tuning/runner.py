@@ -45,6 +45,7 @@ import math
 import os
 import platform
 import time
+import threading
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
@@ -187,9 +188,20 @@ def _ga(problem: Problem, cfg: ga_mod.GAConfig, key, z0) -> Method:
     m, dim = problem.m, problem.dim
     ask, tell = (lambda s: _GA_ASK(s, cfg)), _GA_TELL
 
+    def prepare():
+        """The generation's programs, compiled in the background while the initial
+        population's rollouts compile (a cold start: the two compilations share the cores);
+        arrays of zeros of the shapes and dtypes :func:`tuning.ga.init` and ``chunk`` pass."""
+        s = ga_mod.GAState(population=np.zeros((cfg.pop_size, dim)), fitness=np.zeros(cfg.pop_size), key=key,
+                           generation=np.zeros((), np.int32))  # fmt: skip
+        _GA_RECORD.prepare(s)
+        _GA_ASK.prepare(s, cfg)
+        _GA_TELL.prepare(s, np.zeros((cfg.n_children, dim)), np.zeros(cfg.n_children), key)
+
     def start():
         if z0 is not None and np.shape(z0) != (cfg.pop_size, dim):
             raise TuneError(f"initial_population must have shape ({cfg.pop_size}, {dim}), got {np.shape(z0)}")
+        prepare()
         s = ga_mod.init(key, cfg, dim, problem.fitness, z0)
         return s, _records([_GA_RECORD(s)]), cfg.pop_size * m, problem.computed(cfg.pop_size)
 
@@ -197,7 +209,7 @@ def _ga(problem: Problem, cfg: ga_mod.GAConfig, key, z0) -> Method:
         recs = []
         for _ in range(n):
             children, k = ask(s)
-            s, r = tell(s, children, problem.fitness(children), k)
+            s, r = tell(s, children, np.asarray(problem.fitness(children), np.float64), k)  # as prepare() has it
             recs.append(r)
         return s, _records(recs), {}, n * cfg.n_children * m, n * problem.computed(cfg.n_children)
 
@@ -296,13 +308,17 @@ _COMPILE: list = []
 
 def _compile_seconds() -> float:
     """Seconds JAX has spent tracing, lowering and compiling in this process (so far), and
-    loading programs from the program store (:mod:`ripjax.programs`)."""
+    loading programs from the program store (:mod:`ripjax.programs`): the time a run waited
+    for its programs. A program prepared in the background (``StoredJit.prepare``) counts
+    only for the time a call waited for it (``programs.WAIT_EVENT``), not for the time it
+    compiled while the run went on."""
     if not _COMPILE:
         _COMPILE.append(0.0)
 
         def listen(event, secs, **kw):
             if event in ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
-                         "/jax/core/compile/backend_compile_duration", programs.LOAD_EVENT):  # fmt: skip
+                         "/jax/core/compile/backend_compile_duration", programs.LOAD_EVENT, programs.WAIT_EVENT) \
+                    and not threading.current_thread().name.startswith(programs.PREPARE_THREAD):  # fmt: skip
                 _COMPILE[0] += secs
 
         jax.monitoring.register_event_duration_secs_listener(listen)
