@@ -40,6 +40,7 @@ from __future__ import annotations
 import os
 import re
 import warnings
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 
@@ -151,6 +152,16 @@ def _pool(n: int) -> ThreadPoolExecutor:
     return _POOL[0]
 
 
+def _in_device_threads(fn, items):
+    """``fn`` over ``items`` in the device threads (an iterator of the results, in order:
+    the calls run meanwhile), or at once in this thread where it is the background thread
+    of :func:`ripjax.programs.prepare` (a program prepared there compiles on its own core,
+    not in the queue of the device threads, which the caller's own compilation holds)."""
+    if threading.current_thread().name.startswith(programs.PREPARE_THREAD):
+        return iter([fn(x) for x in items])
+    return _pool(len(items)).map(fn, items)
+
+
 def _load(blob: bytes, device):
     """The program of ``blob`` (:func:`ripjax.programs.to_bytes`) loaded for ``device``, or ``None``.
 
@@ -231,7 +242,7 @@ class DeviceMap:
         ) + tuple((np.shape(v), str(v.dtype), getattr(v, "weak_type", False)) for v in jax.tree_util.tree_leaves(self.shared[0]))  # fmt: skip
         family = (fn if key is None else key, self.n_blk, sig, opts and opts["xla_cpu_prefer_vector_width"])
         if self.n_blk == 1:  # a program compiled for a larger one-block batch serves (padded)
-            bigger = [p for p in _SIZES.get(family, ()) if self.per < p <= 4 * self.per
+            bigger = [p for p in list(_SIZES.get(family, ())) if self.per < p <= 4 * self.per
                       and all(((family, p), d) in _COMPILED for d in self.devs)]  # fmt: skip
             if bigger:
                 self.per = min(bigger)
@@ -247,7 +258,7 @@ class DeviceMap:
 
             def compile_all(todo):  # lowered here, compiled concurrently in the device threads (XLA compiles without the GIL)
                 low = [lower(*t) for t in todo]
-                running = _pool(len(low)).map(lambda lo: programs.compile_program(lo, opts), low)
+                running = _in_device_threads(lambda lo: programs.compile_program(lo, opts), low)
                 programs.start_prepared()  # the programs a caller queued for later compile meanwhile (GIL free)
                 out = list(running)
                 for (d, _, _), (c, _) in zip(todo, out):
@@ -256,7 +267,7 @@ class DeviceMap:
 
             def load_all(todo, blob):  # the same binary for each device, loaded concurrently in the device threads
                 # (~0.35 s each on CPU): neither lowered nor compiled again; the devices it could not be loaded for
-                loaded = list(_pool(len(todo)).map(lambda t: _load(blob, t[0]), todo)) if blob and todo else [None] * len(todo)
+                loaded = list(_in_device_threads(lambda t: _load(blob, t[0]), todo)) if blob and todo else [None] * len(todo)
                 for (d, _, _), c in zip(todo, loaded):
                     if c is not None:
                         _COMPILED[(ck, d)] = c
@@ -275,11 +286,13 @@ class DeviceMap:
                 _BLOBS[ck] = blob
             if left:  # where loading is not possible: compiled (or loaded from its own cache entry) per device
                 compile_all(left)
-            while len(_COMPILED) > 64:
-                _COMPILED.pop(next(iter(_COMPILED)))
-            live = {k for k, _ in _COMPILED}
-            for k in [k for k in _BLOBS if k not in live]:
-                _BLOBS.pop(k)
+            # bookkeeping on snapshots (list() of a dict is one step for the GIL): a DeviceMap can be
+            # built in the background thread of ripjax.programs.prepare while another is built here
+            for k in list(_COMPILED)[: max(0, len(_COMPILED) - 64)]:
+                _COMPILED.pop(k, None)
+            live = {k for k, _ in list(_COMPILED)}
+            for k in [k for k in list(_BLOBS) if k not in live]:
+                _BLOBS.pop(k, None)
         self.compiled = [_COMPILED[(ck, d)] for d in self.devs]
 
     def _split(self, batched):

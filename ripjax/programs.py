@@ -65,7 +65,7 @@ import numpy as np
 
 __all__ = ["LOAD_EVENT", "WAIT_EVENT", "PREPARE_THREAD", "PACKAGES", "Unstable", "stable", "digest", "store_dir",
            "to_bytes", "from_bytes", "load", "save", "compile_program", "cached_bytes", "jit", "StoredJit", "clear",
-           "start_prepared"]  # fmt: skip
+           "prepare", "start_prepared", "take"]  # fmt: skip
 
 LOAD_EVENT = "/ripjax/programs/load_duration"  # a jax.monitoring duration event: seconds of each from_bytes load
 WAIT_EVENT = "/ripjax/programs/wait_duration"  # seconds a call waited for its program to be prepared (StoredJit.prepare)
@@ -432,7 +432,6 @@ class StoredJit:
         self.jitted = jax.jit(fun, static_argnames=static)
         self.lower = self.jitted.lower
         self._compiled: dict = {}
-        self._pending: dict = {}  # key -> Future of a program being prepared (prepare)
         functools.update_wrapper(self, fun)
         _JITS.add(self)
 
@@ -473,8 +472,7 @@ class StoredJit:
         k, positional, dev, dyn = r
         c = self._compiled.get(k)
         if c is None:
-            pending = self._pending.pop(k, None)  # a prepared program: started (a Future), or only queued
-            c = None if pending is None else _wait(pending)
+            c = take(("jit", id(self), k))  # a program prepared for this call (None: none, or not started)
             if c is None:
                 c = self._program(k, positional, dev)
             if len(self._compiled) >= _PER_FUNCTION:
@@ -493,11 +491,10 @@ class StoredJit:
         generation while the first population's rollouts compile. ``False`` where nothing
         was queued (the call would be ``jax.jit``'s own, or the program is there already)."""
         r = self._resolve(args, kwargs)
-        if r is None or r[0] in self._compiled or r[0] in self._pending:
+        if r is None or r[0] in self._compiled:
             return False
-        self._pending[r[0]] = None  # queued: started by start_prepared
-        _QUEUED.append((self, r[:3]))
-        return True
+        k, positional, dev, _ = r
+        return prepare(("jit", id(self), k), functools.partial(self._program, k, positional, dev))
 
     def _program(self, k, positional, dev):
         statics, tree, avals = k
@@ -531,26 +528,50 @@ def clear() -> None:
     """Drop the programs every :func:`jit` function holds in this process (not the store)."""
     for j in list(_JITS):
         j._compiled.clear()
-        j._pending.clear()
     _QUEUED.clear()
+    _PENDING.clear()
 
 
 _PREPARE: list = []
-_QUEUED: list = []  # (StoredJit, (key, positional, device)) queued by prepare, not started yet
+_QUEUED: list = []  # (key, thunk) queued by prepare, not started yet
+_PENDING: dict = {}  # key -> None (queued) or the Future of its thunk (started)
+
+
+def prepare(key, thunk) -> bool:
+    """Queue ``thunk()`` (a program's preparation: trace, compile, load) under ``key``, to
+    run in the background thread at the next :func:`start_prepared`; its result is then
+    taken (:func:`take`) by the caller that needs it. ``False`` where ``key`` is queued already.
+    :meth:`StoredJit.prepare` and :meth:`ripjax.parallel.DeviceMap.prepare` queue through it."""
+    if key in _PENDING:
+        return False
+    _PENDING[key] = None
+    _QUEUED.append((key, thunk))
+    return True
 
 
 def start_prepared() -> int:
-    """Start the programs queued by :meth:`StoredJit.prepare` in the background thread (in
-    the order queued); the number started. For a caller about to wait for a compilation
-    that does not need the GIL (:class:`ripjax.parallel.DeviceMap`'s compile in its device
-    threads): the idle core traces and compiles them meanwhile."""
+    """Start what :func:`prepare` queued, in the background thread (in the order queued);
+    the number started. For a caller about to wait for a compilation that does not need
+    the GIL (:class:`ripjax.parallel.DeviceMap`'s compile in its device threads): the idle
+    core traces and compiles the queued programs meanwhile."""
     n = 0
     while _QUEUED:
-        j, (k, positional, dev) = _QUEUED.pop(0)
-        if k in j._pending and j._pending[k] is None:  # still queued (not taken by a call meanwhile)
-            j._pending[k] = _prepare_pool().submit(j._program, k, positional, dev)
+        key, thunk = _QUEUED.pop(0)
+        if key in _PENDING and _PENDING[key] is None:  # still queued (not taken by a caller meanwhile)
+            _PENDING[key] = _prepare_pool().submit(thunk)
             n += 1
     return n
+
+
+def take(key):
+    """The result of what was prepared under ``key`` (waiting for it where it still runs),
+    or ``None``: nothing prepared, only queued (never started: the caller makes it
+    itself), or failed (the caller makes it again, and reports the error). Inside the
+    background thread (a preparation asking for its own key) ``None``, and the entry stays."""
+    if threading.current_thread().name.startswith(PREPARE_THREAD):
+        return None
+    pending = _PENDING.pop(key, None)
+    return None if pending is None else _wait(pending)
 
 
 def _wait(pending):

@@ -17,6 +17,35 @@ from ripjax.sweep.runner import ALIGN, plan_chunks
 from ripjax.sweep.stats import LogHistogram, logistic_regression, mutual_information_bits, wilson
 from ripjax.sweep.summary import QUANTILE_METRICS, OnlineSummary
 
+def test_a_prepared_replay_compiles_beside_the_sweep_and_replays_it_bitwise(tmp_path, lqg, monkeypatch):
+    """``prepare_replay`` (what ``ripjax sweep`` queues before its sweep): the replay's
+    program compiles in the background thread while the sweep's compiles, the replay takes
+    it (no compilation of its own), and its samples are the sweep's, bit for bit."""
+    import threading
+
+    from ripjax import programs
+    from ripjax.sweep.replay import prepare_replay
+
+    seen, real = [], programs.compile_program
+    monkeypatch.setattr(programs, "compile_program",
+                        lambda lo, o=None: (seen.append(threading.current_thread().name), real(lo, o))[1])  # fmt: skip
+    p, cl = lqg
+    dist = load_dist_text(DIST)
+    kw = dict(duration=0.2, dtype="float64")
+    idx = [0, 7, 40]
+    assert prepare_replay(cl, p, dist, len(idx), **kw) and not prepare_replay(cl, p, dist, len(idx), **kw)
+    run_sweep(cl, p, dist, n=48, chunk=48, block=48, out=tmp_path, plot=False, seed=11, **kw)
+    assert [t.startswith(programs.PREPARE_THREAD) for t in seen] == [False, True]  # the sweep's, then the replay's
+    reps = replay_samples(cl, p, dist, idx, seed=11, **kw)
+    assert len(seen) == 2
+    s = read_samples(tmp_path / "samples.parquet")
+    for i, rep in zip(idx, reps):
+        assert rep["accepted"] == bool(s["accepted"][i])
+        if rep["accepted"]:
+            for c in ("iae_alpha", "iae_theta", "u_max", "u_energy"):
+                assert float(getattr(rep["result"].metrics, c)) == float(s[c][i]), (i, c)
+
+
 SENSOR = {"noise_std": [1e-3, 1e-3], "counts_per_rev": 2048.0}
 DIST = """\
 [plant]

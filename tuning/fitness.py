@@ -339,6 +339,12 @@ class Problem:
                        preset_name=self.preset_name, devices=self.devices, shard_min=self.shard_min)  # fmt: skip
         return self._twins[dtype]
 
+    def prepare(self, n: int) -> None:
+        """Queue the design program that evaluating ``n`` candidates will need
+        (``programs.StoredJit.prepare``): compiled in the background while the device runner
+        next compiles its rollouts, instead of on the way to the next evaluation."""
+        self._design.prepare(np.zeros((n, self.dim), self.dtype))
+
     def describe(self) -> dict:
         """JSON description of everything that determines the fitness (for result files
         and the resume check)."""

@@ -197,6 +197,8 @@ def _ga(problem: Problem, cfg: ga_mod.GAConfig, key, z0) -> Method:
         _GA_RECORD.prepare(s)
         _GA_ASK.prepare(s, cfg)
         _GA_TELL.prepare(s, np.zeros((cfg.n_children, dim)), np.zeros(cfg.n_children), key)
+        problem.prepare(cfg.n_children)  # the children's designs
+        problem.with_dtype("float64").prepare(1)  # the best candidate's exact rescoring (details)
 
     def start():
         if z0 is not None and np.shape(z0) != (cfg.pop_size, dim):

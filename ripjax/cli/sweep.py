@@ -256,6 +256,11 @@ def _sweep_replay_write(args, model, cl, dist, rec_path, run_sweep, job) -> int:
     from ..distributions import DistributionError
     from ..sweep import SweepInterrupted
 
+    if ((args.out is not None and not args.no_trajectories) or rec_path is not None) and (args.process_id or 0) == 0:
+        from ..sweep.replay import ROLES, prepare_replay
+
+        # the best/median/worst replay's program compiles beside the sweep's (_replay_and_record)
+        prepare_replay(cl, model, dist, len(ROLES), duration=args.duration, dt=args.dt, dtype=args.dtype)
     try:
         res = run_sweep(
             cl, model, dist, n=args.n, chunk=args.chunk, seed=args.seed, duration=args.duration, dt=args.dt,

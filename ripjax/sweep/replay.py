@@ -9,6 +9,7 @@ to record and save the best, median and worst samples.
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
@@ -19,10 +20,11 @@ import numpy as np
 from ..closed_loop import ClosedLoop
 from ..distributions import DistSpec
 from ..params import PlantParams
-from ..parallel import device_map
+from .. import programs
+from ..parallel import DeviceMap, device_map
 from .runner import ALIGN, _one_sample, _setup
 
-__all__ = ["replay_samples", "ROLES", "save_best_median_worst"]
+__all__ = ["replay_samples", "prepare_replay", "ROLES", "save_best_median_worst"]
 
 ROLES = ("best", "median", "worst")
 
@@ -65,13 +67,9 @@ def replay_samples(
         idx.append(int(i))
     if not idx:
         return []
-    jdtype = jnp.dtype(dtype)
-    spec, cfg, with_sensor, bsens, gains = _setup(closed_loop, model, dist, duration, dt, jdtype, save_every)
-    key_data = jax.random.key_data(jax.random.key(int(seed)))
-    args = (gains, jnp.asarray(bsens), key_data)
-    one = _one_sample(cfg, closed_loop.controller, spec, jdtype, with_sensor)
-    o = device_map(one, np.asarray(idx, np.int64), args, devices=jax.local_devices()[:1], block=ALIGN, lanes=ALIGN,
-                   key=("replay", cfg, closed_loop.controller, spec, str(jdtype), with_sensor))  # fmt: skip
+    programs.take(_prepared(closed_loop, model, dist, len(idx), duration, dt, dtype, save_every))  # see prepare_replay
+    one, args, kw, cfg = _replay_map(closed_loop, model, dist, seed, duration, dt, dtype, save_every)
+    o = device_map(one, np.asarray(idx, np.int64), args, **kw)
     vals, ok, plant, res = o["values"], o["accepted"], o["plant"], o["result"]
     out = []
     for j, i in enumerate(idx):
@@ -84,6 +82,41 @@ def replay_samples(
             "result": jax.tree_util.tree_map(lambda v, j=j: v[j], res),
         })  # fmt: skip
     return out
+
+
+def _replay_map(closed_loop, model, dist, seed, duration, dt, dtype, save_every):
+    """``(one, shared, device_map keywords, cfg)`` of :func:`replay_samples`."""
+    jdtype = jnp.dtype(dtype)
+    spec, cfg, with_sensor, bsens, gains = _setup(closed_loop, model, dist, duration, dt, jdtype, save_every)
+    key_data = jax.random.key_data(jax.random.key(int(seed)))
+    one = _one_sample(cfg, closed_loop.controller, spec, jdtype, with_sensor)
+    kw = dict(devices=jax.local_devices()[:1], block=ALIGN, lanes=ALIGN,
+              key=("replay", cfg, closed_loop.controller, spec, str(jdtype), with_sensor))  # fmt: skip
+    return one, (gains, jnp.asarray(bsens), key_data), kw, cfg
+
+
+def _prepared(closed_loop, model, dist, n, duration, dt, dtype, save_every):
+    """The key of :func:`prepare_replay`'s job (the same objects, the same settings)."""
+    return ("replay_samples", id(closed_loop), id(model), id(dist), n, float(duration), float(dt), dtype, save_every)
+
+
+def _compile_replay(closed_loop, model, dist, n, duration, dt, dtype, save_every):
+    one, args, kw, _ = _replay_map(closed_loop, model, dist, 0, duration, dt, dtype, save_every)
+    DeviceMap(one, np.zeros(n, np.int64), args, **kw)  # compiled (or loaded) for the process: the replay finds it
+
+
+def prepare_replay(closed_loop: ClosedLoop, model: PlantParams, dist: DistSpec | None, n: int, *,
+                   duration: float = 5.0, dt: float = 1e-3, dtype: str = "float32", save_every: int = 1) -> bool:  # fmt: skip
+    """Queue the program that :func:`replay_samples` of ``n`` indices with these objects and
+    settings will run (:func:`ripjax.programs.prepare`): it is traced and compiled in the
+    background while the sweep's own program compiles (the two compilations share the
+    cores; ``ripjax sweep``'s best/median/worst replay), and the replay waits for it instead
+    of compiling it again. Nothing changes in what the replay computes. ``False`` where it
+    is queued already."""
+    if dtype not in ("float32", "float64"):
+        raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
+    what = (closed_loop, model, dist, int(n), duration, dt, dtype, save_every)
+    return programs.prepare(_prepared(*what), functools.partial(_compile_replay, *what))
 
 
 def save_best_median_worst(
