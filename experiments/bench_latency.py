@@ -28,6 +28,7 @@ Usage::
 
     python experiments/bench_latency.py                        # the four commands (minutes)
     python experiments/bench_latency.py --baseline /tmp/before # with a before column
+    python experiments/bench_latency.py --baseline /tmp/before --repeat 3  # medians of 3 runs each
     python experiments/bench_latency.py --quick                # --help and params (a test runs it)
 
 Writes ``<out>/bench_latency.json`` and ``<out>/bench_latency.md`` (default ``docs/results``;
@@ -79,7 +80,12 @@ def parse_args(argv=None):
     ap.add_argument("--baseline", type=Path, default=None, metavar="SRC", help="a 'before' ripjax source tree")
     ap.add_argument("--out", type=Path, default=None, help="output folder (default docs/results)")
     ap.add_argument("--python", default=sys.executable, help="interpreter to run the commands with")
-    return ap.parse_args(argv)
+    ap.add_argument("--repeat", type=int, default=1, metavar="N",
+                    help="cold+warm runs of each command and tree, interleaved; the table shows each one's median run")  # fmt: skip
+    args = ap.parse_args(argv)
+    if args.repeat < 1:
+        ap.error(f"--repeat must be an integer >= 1, got {args.repeat}")
+    return args
 
 
 def import_seconds(stderr: str) -> tuple[float, str]:
@@ -152,25 +158,41 @@ def _loadavg():
         return None
 
 
-def measure(commands: dict, trees: dict, python: str) -> list[dict]:
-    """Every command cold then warm, the trees interleaved; one row per (command, tree, state)."""
+def measure(commands: dict, trees: dict, python: str, repeat: int = 1) -> list[dict]:
+    """Every command cold then warm, the trees interleaved, ``repeat`` times (a fresh
+    cache each time); one row per run (``repeat``: its index)."""
     rows = []
     with tempfile.TemporaryDirectory(prefix="ripjax-latency-") as tmp:
         work = Path(tmp)
         for name, args in commands.items():
-            caches = {}
-            for state in ("cold", "warm"):
-                for tree, src in trees.items():
-                    if state == "cold":
-                        caches[tree] = Path(tempfile.mkdtemp(dir=work, prefix=f"cache-{tree}-"))
-                    load = _loadavg()
-                    r = run_once(python, src, args, caches[tree], work)
-                    r.update(command=name, tree=tree, state=state, args=args, load_avg_before=load)
-                    rows.append(r)
-                    print(f"  {name:<9} {tree:<7} {state}: {r['wall_s']:7.2f} s wall, {r['cpu_s']:7.2f} s cpu, "
-                          f"{r['n_backend_compiles']} compiles, {r['cache_hits']} cache hits  "
-                          f"(load {load[0] if load else '?'})", flush=True)  # fmt: skip
+            for rep in range(repeat):
+                caches = {}
+                for state in ("cold", "warm"):
+                    for tree, src in trees.items():
+                        if state == "cold":
+                            caches[tree] = Path(tempfile.mkdtemp(dir=work, prefix=f"cache-{tree}-"))
+                        load = _loadavg()
+                        r = run_once(python, src, args, caches[tree], work)
+                        r.update(command=name, tree=tree, state=state, args=args, load_avg_before=load, repeat=rep)
+                        rows.append(r)
+                        print(f"  {name:<9} {tree:<7} {state}: {r['wall_s']:7.2f} s wall, {r['cpu_s']:7.2f} s cpu, "
+                              f"{r['n_backend_compiles']} compiles, {r['cache_hits']} cache hits  "
+                              f"(load {load[0] if load else '?'})", flush=True)  # fmt: skip
     return rows
+
+
+def medians(runs: list[dict]) -> list[dict]:
+    """Per (command, tree, state), in the order first run: the run of median wall time (the
+    lower median of an even count; a real run, so that its parts add up), with
+    ``walls_s``, every run's wall time, in run order."""
+    groups: dict = {}
+    for r in runs:
+        groups.setdefault((r["command"], r["tree"], r["state"]), []).append(r)
+    out = []
+    for g in groups.values():
+        med = sorted(g, key=lambda r: r["wall_s"])[(len(g) - 1) // 2]
+        out.append({**med, "walls_s": [r["wall_s"] for r in g]})
+    return out
 
 
 def import_cost(python: str, module: str, repeats: int = 3) -> dict:
@@ -217,14 +239,18 @@ def markdown(res: dict) -> str:
     ]
     for name, args in res["commands"].items():
         lines.append(f"- {name}: `ripjax {' '.join(args)}`")
-    lines += ["", "| command | tree | cache | wall | cpu | target | " + " | ".join(PARTS) + " | compiles | cache hits |",
-              "|---" * (8 + len(PARTS)) + "|"]  # fmt: skip
+    n = res.get("repeat", 1)
+    if n > 1:
+        lines += ["", f"Each command ran {n} times per tree and cache state, interleaved, each time with a fresh "
+                  "cache; a row is the run of median wall time (its parts add up), `walls` every run's wall time."]  # fmt: skip
+    lines += ["", "| command | tree | cache | wall | cpu | target | " + " | ".join(PARTS) + " | compiles | cache hits "
+              "| walls |", "|---" * (9 + len(PARTS)) + "|"]  # fmt: skip
     for r in res["rows"]:
         t = TARGETS.get((r["command"], r["state"]))
         lines.append(
             f"| {r['command']} | {r['tree']} | {r['state']} | {fmt(r['wall_s'])} | {fmt(r['cpu_s'])} | "
             f"{'< ' + fmt(t) if t else '-'} | " + " | ".join(fmt(r["parts_s"][k]) for k in PARTS)
-            + f" | {r['n_backend_compiles']} | {r['cache_hits']} |"
+            + f" | {r['n_backend_compiles']} | {r['cache_hits']} | {' / '.join(fmt(w) for w in r['walls_s'])} |"
         )
     lines += ["", "Single modules, each imported in a fresh interpreter (`-X importtime`, cumulative, "
               "median of 3): what a command pays for the ones it imports.", "",
@@ -255,7 +281,7 @@ def main(argv=None) -> int:
         trees = {"before": args.baseline.resolve(), "after": ROOT}
     out = args.out or (Path(tempfile.mkdtemp(prefix="bench-latency-")) if args.quick else ROOT / "docs" / "results")
     load0 = _loadavg()
-    rows = measure(commands, trees, args.python)
+    runs = measure(commands, trees, args.python, args.repeat)
     imports = [import_cost(args.python, m) for m in (QUICK_IMPORTS if args.quick else IMPORTS)]
     import jax
 
@@ -270,7 +296,9 @@ def main(argv=None) -> int:
         "targets_s": {f"{c} {s}": v for (c, s), v in TARGETS.items()},
         "machine": {"cpu": _cpu_model(), "cores": os.cpu_count(), "platform": platform.platform(),
                     "jax": jax.__version__, "load_avg_before": load0, "load_avg_after": _loadavg()},  # fmt: skip
-        "rows": rows,
+        "repeat": args.repeat,
+        "rows": medians(runs),  # what the table shows
+        "runs": runs,
         "imports": imports,
     }
     out.mkdir(parents=True, exist_ok=True)

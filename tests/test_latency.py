@@ -132,14 +132,14 @@ def test_bench_latency_quick_table_matches_json(tmp_path):
     sys.path.insert(0, str(ROOT / "experiments"))
     from bench_latency import PARTS, main
 
-    assert main(["--quick", "--out", str(tmp_path)]) == 0
+    assert main(["--quick", "--out", str(tmp_path), "--repeat", "2"]) == 0
     res = json.loads((tmp_path / "bench_latency.json").read_text())
     md = (tmp_path / "bench_latency.md").read_text()
 
     lines = md.splitlines()
     imports_at = lines.index("| module | version | import s |")
     rows = [l for l in lines[:imports_at] if l.startswith("| ") and not l.startswith("| command")]
-    assert len(rows) == len(res["rows"]) == 2 * len(res["commands"])
+    assert len(rows) == len(res["rows"]) == 2 * len(res["commands"]) and len(res["runs"]) == 2 * len(res["rows"])
     imp = [l for l in lines[imports_at + 2 :] if l.startswith("| ")]
     assert [r["module"] for r in res["imports"]] == ["numpy", "ml_dtypes"] and len(imp) == 2
     for line, r in zip(imp, res["imports"]):
@@ -153,7 +153,9 @@ def test_bench_latency_quick_table_matches_json(tmp_path):
         assert float(cells[4]) == pytest.approx(r["cpu_s"], abs=0.006)
         for cell, k in zip(cells[6 : 6 + len(PARTS)], PARTS):
             assert float(cell) == pytest.approx(r["parts_s"][k], abs=0.006)
-        assert int(cells[-2]) == r["n_backend_compiles"] and int(cells[-1]) == r["cache_hits"]
+        assert int(cells[-3]) == r["n_backend_compiles"] and int(cells[-2]) == r["cache_hits"]
+        assert [float(w) for w in cells[-1].split(" / ")] == pytest.approx(r["walls_s"], abs=0.006)
+        assert r["wall_s"] == sorted(r["walls_s"])[0]  # the median run (the lower one of two) is one of the runs
         # the parts add up to the wall time (in-process parts + start/exit = wall)
         assert sum(r["parts_s"].values()) == pytest.approx(r["wall_s"], rel=0.05, abs=0.05)
     helps = [r for r in res["rows"] if r["command"] == "help"]
