@@ -12,6 +12,10 @@ Usage: ``python -X importtime experiments/_latency_probe.py OUT.json -- ARGS...`
   apart as ``cache_load_s``), ``n_backend_compiles`` and ``cache_hits``; ``store_load_s``:
   programs loaded from ripjax's program store (``ripjax.programs.LOAD_EVENT``: not traced,
   lowered or compiled);
+- ``background_s``: tracing, lowering, compiling and loading in ripjax's background
+  thread (``ripjax.programs.prepare``: programs compiled beside the command's own, not on
+  its path; none of the other entries); ``wait_s``: the command's waits for those
+  (``ripjax.programs.WAIT_EVENT``);
 - ``write_s``: time inside ``ripjax.io``'s atomic writers and the sweep's Parquet writer;
 - ``rc``: the command's exit status.
 
@@ -27,6 +31,7 @@ T0 = time.perf_counter()
 
 import json  # noqa: E402
 import sys  # noqa: E402
+import threading  # noqa: E402
 
 EVENTS = {
     "jaxpr_trace_duration": "trace_s",
@@ -34,13 +39,15 @@ EVENTS = {
     "backend_compile_duration": "backend_compile_s",
     "cache_retrieval_time_sec": "cache_load_s",
     "load_duration": "store_load_s",  # ripjax.programs.LOAD_EVENT: programs loaded from the program store
+    "wait_duration": "wait_s",  # ripjax.programs.WAIT_EVENT: waits for a program prepared in the background
 }
+BACKGROUND = "ripjax-prepare"  # ripjax.programs.PREPARE_THREAD (not imported: an older tree has none)
 
 
 def main() -> int:
     out_path, argv = sys.argv[1], sys.argv[3:]
     rec = {k: 0.0 for k in EVENTS.values()}
-    rec.update(n_backend_compiles=0, cache_hits=0, write_s=0.0)
+    rec.update(n_backend_compiles=0, cache_hits=0, write_s=0.0, background_s=0.0)
 
     import ripjax.io as rio
 
@@ -63,9 +70,13 @@ def main() -> int:
         def on_duration(event, duration, **kw):
             key = EVENTS.get(event.rsplit("/", 1)[-1])
             if key:
-                rec[key] += duration
                 if key == "backend_compile_s":
                     rec["n_backend_compiles"] += 1
+                if threading.current_thread().name.startswith(BACKGROUND):  # beside the command, not on its path
+                    if key in ("trace_s", "lower_s", "backend_compile_s", "store_load_s"):
+                        rec["background_s"] += duration
+                    return
+                rec[key] += duration
 
         def on_event(event, **kw):
             if event == "/jax/compilation_cache/cache_hits":

@@ -11,6 +11,9 @@ run), and is broken down into:
 - ``trace``, ``lower``: JAX tracing to jaxprs and lowering to StableHLO (``jax.monitoring``);
 - ``compile``: XLA compilation (``backend_compile_duration`` less ``cache_load``);
 - ``cache_load``: loading executables from the persistent compilation cache and from ripjax's program store (``ripjax.programs``: not traced or lowered);
+- ``background``: not a part of the wall time: tracing, lowering and compiling done beside
+  the command, in ripjax's background thread (``ripjax.programs.prepare``), while it waited
+  for another compilation (the parts count only the command's waits for those, in ``compile``);
 - ``write``: ``ripjax.io``'s atomic writers and the sweep's Parquet writer;
 - ``run``: the rest of the in-process time: the rollouts, the controller design, the
   Python around them (the command's own timing line is kept in ``own_timing``).
@@ -129,7 +132,8 @@ def run_once(python: str, src: Path, args: list[str], cache: Path, work: Path) -
     if p.returncode != 0 or not probe_json.exists():
         raise RuntimeError(f"ripjax {' '.join(argv)} failed ({p.returncode}):\n{err[-2000:]}")
     rec = json.loads(probe_json.read_text())
-    compile_s = max(0.0, rec["backend_compile_s"] - rec["cache_load_s"])
+    # a wait for a program compiled in the background is compilation the command waited for
+    compile_s = max(0.0, rec["backend_compile_s"] - rec["cache_load_s"]) + rec.get("wait_s", 0.0)
     parts = {
         "start_exit": max(0.0, wall - rec["in_process_s"]),
         "import": imp,
@@ -144,6 +148,7 @@ def run_once(python: str, src: Path, args: list[str], cache: Path, work: Path) -
         "wall_s": wall,
         "cpu_s": (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime),
         "parts_s": parts,
+        "background_s": rec.get("background_s", 0.0),
         "n_backend_compiles": rec["n_backend_compiles"],
         "cache_hits": rec["cache_hits"],
         "cache_entries_after": sum(1 for _ in cache.rglob("*") if _.is_file()) if cache.exists() else 0,
@@ -234,7 +239,8 @@ def markdown(res: dict) -> str:
         "",
         "Seconds. cold: empty compilation cache; warm: the cache the cold run filled. "
         "run = the rest of the command (rollouts, design, Python). "
-        "compile is XLA's; trace + lower is JAX's. Commands:",
+        "compile is XLA's; trace + lower is JAX's; background is compiled beside the command (not in its wall time). "
+        "Commands:",
         "",
     ]
     for name, args in res["commands"].items():
@@ -243,14 +249,15 @@ def markdown(res: dict) -> str:
     if n > 1:
         lines += ["", f"Each command ran {n} times per tree and cache state, interleaved, each time with a fresh "
                   "cache; a row is the run of median wall time (its parts add up), `walls` every run's wall time."]  # fmt: skip
-    lines += ["", "| command | tree | cache | wall | cpu | target | " + " | ".join(PARTS) + " | compiles | cache hits "
-              "| walls |", "|---" * (9 + len(PARTS)) + "|"]  # fmt: skip
+    lines += ["", "| command | tree | cache | wall | cpu | target | " + " | ".join(PARTS) + " | background | compiles "
+              "| cache hits | walls |", "|---" * (10 + len(PARTS)) + "|"]  # fmt: skip
     for r in res["rows"]:
         t = TARGETS.get((r["command"], r["state"]))
         lines.append(
             f"| {r['command']} | {r['tree']} | {r['state']} | {fmt(r['wall_s'])} | {fmt(r['cpu_s'])} | "
             f"{'< ' + fmt(t) if t else '-'} | " + " | ".join(fmt(r["parts_s"][k]) for k in PARTS)
-            + f" | {r['n_backend_compiles']} | {r['cache_hits']} | {' / '.join(fmt(w) for w in r['walls_s'])} |"
+            + f" | {fmt(r.get('background_s', 0.0))} | {r['n_backend_compiles']} | {r['cache_hits']} | "
+            f"{' / '.join(fmt(w) for w in r['walls_s'])} |"
         )
     lines += ["", "Single modules, each imported in a fresh interpreter (`-X importtime`, cumulative, "
               "median of 3): what a command pays for the ones it imports.", "",

@@ -154,6 +154,7 @@ def test_bench_latency_quick_table_matches_json(tmp_path):
         for cell, k in zip(cells[6 : 6 + len(PARTS)], PARTS):
             assert float(cell) == pytest.approx(r["parts_s"][k], abs=0.006)
         assert int(cells[-3]) == r["n_backend_compiles"] and int(cells[-2]) == r["cache_hits"]
+        assert float(cells[6 + len(PARTS)]) == pytest.approx(r["background_s"], abs=0.006)
         assert [float(w) for w in cells[-1].split(" / ")] == pytest.approx(r["walls_s"], abs=0.006)
         assert r["wall_s"] == sorted(r["walls_s"])[0]  # the median run (the lower one of two) is one of the runs
         # the parts add up to the wall time (in-process parts + start/exit = wall)
