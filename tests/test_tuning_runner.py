@@ -179,3 +179,36 @@ def test_cmaes_solves_a_small_problem():
     assert float(s2.best_fitness) == float(s.best_fitness)
     with pytest.raises(CMAESError, match="pop_size"):
         CMAESConfig(pop_size=2)
+
+
+def test_a_cold_ga_compiles_its_generation_beside_the_first_rollouts(monkeypatch):
+    """A GA run whose programs are new to the process and the store: the generation's
+    programs (ask, tell, record) and the next designs are compiled in ripjax's background
+    thread while the first population's rollout program compiles, each exactly once, and
+    the run's result is the one without them (the same seed, a process that has them)."""
+    import re
+    import threading
+
+    from ripjax import programs
+
+    seen, real = [], programs.compile_program
+
+    def recording(lowered, options=None):
+        name = re.search(r"module @(\S+)", lowered.as_text()).group(1)
+        seen.append((name, threading.current_thread().name.startswith(programs.PREPARE_THREAD)))
+        return real(lowered, options)
+
+    monkeypatch.setattr(programs, "compile_program", recording)
+    p = ripjax.preset("rotpen")
+    loop = build("pd+lqr", p, preset_name="rotpen")
+    fresh = Problem(loop, space_preset("thesis"), p, FitnessConfig(duration=0.37), preset_name="rotpen")
+    cfg = GAConfig(pop_size=11, generations=2)  # shapes no other test compiles
+    first = tune(fresh, ga=cfg, seed=5, chunk=1)
+    background = {n for n, b in seen if b}
+    assert {"jit_ask", "jit_record", "jit_design"} <= background and len(background) >= 4, seen
+    for name in ("jit_ask", "jit_record", "jit__lambda"):  # the generation (tell: a lambda): once, in the background
+        assert [b for n, b in seen if n == name] == [True], (name, seen)
+    assert [b for n, b in seen if n == "jit_design"] == [False, True, True], seen  # population; children, rescoring
+    assert not any(b for n, b in seen if n == "jit_program")  # the rollouts: in the device runner's threads
+    again = tune(fresh, ga=cfg, seed=5, chunk=1)  # every program there now: nothing prepared, the same run
+    assert again["best_fitness"] == first["best_fitness"] and again["history"] == first["history"]
