@@ -69,7 +69,7 @@ __all__ = ["LOAD_EVENT", "WAIT_EVENT", "PREPARE_THREAD", "PACKAGES", "Unstable",
 
 LOAD_EVENT = "/ripjax/programs/load_duration"  # a jax.monitoring duration event: seconds of each from_bytes load
 WAIT_EVENT = "/ripjax/programs/wait_duration"  # seconds a call waited for its program to be prepared (StoredJit.prepare)
-PREPARE_THREAD = "ripjax-prepare"  # the name (prefix) of the thread StoredJit.prepare compiles in
+PREPARE_THREAD = "ripjax-prepare"  # the name (prefix) of the thread what prepare() queued runs in
 PACKAGES = ("ripjax", "tuning")  # whose source the key covers: functions and classes from these only
 _EXTERNAL = ("jax", "jaxlib", "numpy", "optax", "scipy")  # their versions are in the key
 _FOLDER = "ripjax-programs"
@@ -541,7 +541,7 @@ def prepare(key, thunk) -> bool:
     """Queue ``thunk()`` (a program's preparation: trace, compile, load) under ``key``, to
     run in the background thread at the next :func:`start_prepared`; its result is then
     taken (:func:`take`) by the caller that needs it. ``False`` where ``key`` is queued already.
-    :meth:`StoredJit.prepare` and :meth:`ripjax.parallel.DeviceMap.prepare` queue through it."""
+    :meth:`StoredJit.prepare` and :func:`ripjax.sweep.replay.prepare_replay` queue through it."""
     if key in _PENDING:
         return False
     _PENDING[key] = None
@@ -575,8 +575,8 @@ def take(key):
 
 
 def _wait(pending):
-    """The program of a :meth:`StoredJit.prepare` future, or ``None`` where preparing it
-    failed (the caller then compiles it, and reports any error, in its own thread). The
+    """The result of a :func:`prepare` job's future, or ``None`` where the job failed (the
+    caller then makes the program itself, and reports any error, in its own thread). The
     wait is reported as :data:`WAIT_EVENT`: compilation time the caller did wait for."""
     import jax
 
@@ -590,7 +590,7 @@ def _wait(pending):
 
 
 def _prepare_pool():
-    """The one background thread that :meth:`StoredJit.prepare` compiles in."""
+    """The one background thread that what :func:`prepare` queued runs in."""
     if not _PREPARE:
         from concurrent.futures import ThreadPoolExecutor
 

@@ -115,6 +115,8 @@ def prepare_replay(closed_loop: ClosedLoop, model: PlantParams, dist: DistSpec |
     is queued already."""
     if dtype not in ("float32", "float64"):
         raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"prepare_replay: n (the number of samples to replay) must be an integer >= 1, got {n!r}")
     what = (closed_loop, model, dist, int(n), duration, dt, dtype, save_every)
     return programs.prepare(_prepared(*what), functools.partial(_compile_replay, *what))
 
