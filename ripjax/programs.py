@@ -528,13 +528,11 @@ def clear() -> None:
     """Drop the programs every :func:`jit` function holds in this process (not the store)."""
     for j in list(_JITS):
         j._compiled.clear()
-    _QUEUED.clear()
     _PENDING.clear()
 
 
 _PREPARE: list = []
-_QUEUED: list = []  # (key, thunk) queued by prepare, not started yet
-_PENDING: dict = {}  # key -> None (queued) or the Future of its thunk (started)
+_PENDING: dict = {}  # key -> the thunk prepare() queued, or its Future once start_prepared() started it
 
 
 def prepare(key, thunk) -> bool:
@@ -544,8 +542,7 @@ def prepare(key, thunk) -> bool:
     :meth:`StoredJit.prepare` and :func:`ripjax.sweep.replay.prepare_replay` queue through it."""
     if key in _PENDING:
         return False
-    _PENDING[key] = None
-    _QUEUED.append((key, thunk))
+    _PENDING[key] = thunk
     return True
 
 
@@ -554,11 +551,12 @@ def start_prepared() -> int:
     the number started. For a caller about to wait for a compilation that does not need
     the GIL (:class:`ripjax.parallel.DeviceMap`'s compile in its device threads): the idle
     core traces and compiles the queued programs meanwhile."""
+    from concurrent.futures import Future
+
     n = 0
-    while _QUEUED:
-        key, thunk = _QUEUED.pop(0)
-        if key in _PENDING and _PENDING[key] is None:  # still queued (not taken by a caller meanwhile)
-            _PENDING[key] = _prepare_pool().submit(thunk)
+    for key, job in list(_PENDING.items()):
+        if not isinstance(job, Future) and _PENDING.get(key) is job:  # queued, and not taken by a caller meanwhile
+            _PENDING[key] = _prepare_pool().submit(job)
             n += 1
     return n
 
@@ -568,10 +566,12 @@ def take(key):
     or ``None``: nothing prepared, only queued (never started: the caller makes it
     itself), or failed (the caller makes it again, and reports the error). Inside the
     background thread (a preparation asking for its own key) ``None``, and the entry stays."""
+    from concurrent.futures import Future
+
     if threading.current_thread().name.startswith(PREPARE_THREAD):
         return None
-    pending = _PENDING.pop(key, None)
-    return None if pending is None else _wait(pending)
+    job = _PENDING.pop(key, None)
+    return _wait(job) if isinstance(job, Future) else None
 
 
 def _wait(pending):
