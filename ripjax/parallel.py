@@ -40,7 +40,6 @@ from __future__ import annotations
 import os
 import re
 import warnings
-import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 
@@ -157,7 +156,7 @@ def _in_device_threads(fn, items):
     the calls run meanwhile), or at once in this thread where it is the background thread
     of :func:`ripjax.programs.prepare` (a program prepared there compiles on its own core,
     not in the queue of the device threads, which the caller's own compilation holds)."""
-    if threading.current_thread().name.startswith(programs.PREPARE_THREAD):
+    if programs.in_background():
         return iter([fn(x) for x in items])
     return _pool(len(items)).map(fn, items)
 

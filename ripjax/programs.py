@@ -65,7 +65,7 @@ import numpy as np
 
 __all__ = ["LOAD_EVENT", "WAIT_EVENT", "PREPARE_THREAD", "PACKAGES", "Unstable", "stable", "digest", "store_dir",
            "to_bytes", "from_bytes", "load", "save", "compile_program", "cached_bytes", "jit", "StoredJit", "clear",
-           "prepare", "start_prepared", "take"]  # fmt: skip
+           "prepare", "start_prepared", "take", "in_background"]  # fmt: skip
 
 LOAD_EVENT = "/ripjax/programs/load_duration"  # a jax.monitoring duration event: seconds of each from_bytes load
 WAIT_EVENT = "/ripjax/programs/wait_duration"  # seconds a call waited for its program to be prepared (StoredJit.prepare)
@@ -561,6 +561,11 @@ def start_prepared() -> int:
     return n
 
 
+def in_background() -> bool:
+    """Whether this thread is the background thread that what :func:`prepare` queued runs in."""
+    return threading.current_thread().name.startswith(PREPARE_THREAD)
+
+
 def take(key):
     """The result of what was prepared under ``key`` (waiting for it where it still runs),
     or ``None``: nothing prepared, only queued (never started: the caller makes it
@@ -568,7 +573,7 @@ def take(key):
     background thread (a preparation asking for its own key) ``None``, and the entry stays."""
     from concurrent.futures import Future
 
-    if threading.current_thread().name.startswith(PREPARE_THREAD):
+    if in_background():
         return None
     job = _PENDING.pop(key, None)
     return _wait(job) if isinstance(job, Future) else None

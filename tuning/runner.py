@@ -45,7 +45,6 @@ import math
 import os
 import platform
 import time
-import threading
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
@@ -320,7 +319,7 @@ def _compile_seconds() -> float:
         def listen(event, secs, **kw):
             if event in ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
                          "/jax/core/compile/backend_compile_duration", programs.LOAD_EVENT, programs.WAIT_EVENT) \
-                    and not threading.current_thread().name.startswith(programs.PREPARE_THREAD):  # fmt: skip
+                    and not programs.in_background():  # fmt: skip
                 _COMPILE[0] += secs
 
         jax.monitoring.register_event_duration_secs_listener(listen)
