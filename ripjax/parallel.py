@@ -247,9 +247,10 @@ class DeviceMap:
                 self.per = min(bigger)
         ck = (family, self.per)
         _SIZES.setdefault(family, set()).add(self.per)
-        args = self._split(example)
-        todo = [(d, a, s) for d, a, s in zip(self.devs, args, self.shared) if (ck, d) not in _COMPILED]
-        if todo:  # the same program for each device that has none yet: compiled once, then loaded for the others
+        missing = [i for i, d in enumerate(self.devs) if (ck, d) not in _COMPILED]
+        if missing:  # the same program for each device that has none yet: compiled once, then loaded for the others
+            args = self._split(example)  # the example's parts, placed: only lowering needs them
+            todo = [(self.devs[i], args[i], self.shared[i]) for i in missing]
             prog = _program(fn, self.n_blk)
 
             def lower(d, a, s):

@@ -71,7 +71,7 @@ LOAD_EVENT = "/ripjax/programs/load_duration"  # a jax.monitoring duration event
 WAIT_EVENT = "/ripjax/programs/wait_duration"  # seconds a call waited for its program to be prepared (StoredJit.prepare)
 PREPARE_THREAD = "ripjax-prepare"  # the name (prefix) of the thread what prepare() queued runs in
 PACKAGES = ("ripjax", "tuning")  # whose source the key covers: functions and classes from these only
-_EXTERNAL = ("jax", "jaxlib", "numpy", "optax", "scipy")  # their versions are in the key
+_EXTERNAL = ("jax", "jaxlib", "numpy", "optax", "scipy", "evosax")  # their versions are in the key
 _FOLDER = "ripjax-programs"
 _FORMAT = 2  # bump when an entry's layout changes
 
@@ -195,7 +195,10 @@ def _sources() -> str:
     return h.hexdigest()
 
 
+@functools.cache
 def _versions() -> tuple:
+    """The versions in the key (looked up once: ``importlib.metadata`` reads each package's
+    metadata files, about 2 ms a package)."""
     out = [("python", sys.version)]
     for d in _EXTERNAL:
         try:

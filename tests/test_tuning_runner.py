@@ -181,11 +181,9 @@ def test_cmaes_solves_a_small_problem():
         CMAESConfig(pop_size=2)
 
 
-def test_a_cold_ga_compiles_its_generation_beside_the_first_rollouts(monkeypatch):
-    """A GA run whose programs are new to the process and the store: the generation's
-    programs (ask, tell, record) and the next designs are compiled in ripjax's background
-    thread while the first population's rollout program compiles, each exactly once, and
-    the run's result is the one without them (the same seed, a process that has them)."""
+def _record_compiles(monkeypatch) -> list:
+    """``(module name, compiled in the background thread)`` of every program compiled from
+    now on (``programs.compile_program``, recorded)."""
     import re
     import threading
 
@@ -199,6 +197,15 @@ def test_a_cold_ga_compiles_its_generation_beside_the_first_rollouts(monkeypatch
         return real(lowered, options)
 
     monkeypatch.setattr(programs, "compile_program", recording)
+    return seen
+
+
+def test_a_cold_ga_compiles_its_generation_beside_the_first_rollouts(monkeypatch):
+    """A GA run whose programs are new to the process and the store: the generation's
+    programs (ask, tell, record) and the next designs are compiled in ripjax's background
+    thread while the first population's rollout program compiles, each exactly once, and
+    the run's result is the one without them (the same seed, a process that has them)."""
+    seen = _record_compiles(monkeypatch)
     p = ripjax.preset("rotpen")
     loop = build("pd+lqr", p, preset_name="rotpen")
     fresh = Problem(loop, space_preset("thesis"), p, FitnessConfig(duration=0.37), preset_name="rotpen")
@@ -212,3 +219,41 @@ def test_a_cold_ga_compiles_its_generation_beside_the_first_rollouts(monkeypatch
     assert not any(b for n, b in seen if n == "jit_program")  # the rollouts: in the device runner's threads
     again = tune(fresh, ga=cfg, seed=5, chunk=1)  # every program there now: nothing prepared, the same run
     assert again["best_fitness"] == first["best_fitness"] and again["history"] == first["history"]
+
+
+def test_a_cold_cmaes_compiles_each_program_once_its_generation_beside_the_first_rollouts(monkeypatch):
+    """CMA-ES: its initial state is one program (op by op it was ~1.3 s of a cold run), and
+    ask and tell are compiled once each (evosax's initial state had weakly typed leaves
+    where tell's are strong: the second generation compiled both again), in the
+    background while the first rollouts compile; a rerun (every program there) is the same run."""
+    seen = _record_compiles(monkeypatch)
+    p = ripjax.preset("rotpen")
+    loop = build("pd+lqr", p, preset_name="rotpen")
+    fresh = Problem(loop, space_preset("thesis"), p, FitnessConfig(duration=0.33), preset_name="rotpen")
+    cfg = CMAESConfig(pop_size=7, generations=3, sigma_init=0.27)  # shapes no other test compiles
+    first = tune(fresh, method="cmaes", cmaes=cfg, seed=2, chunk=1)
+    names = [n for n, _ in seen]
+    assert names.count("jit_init") == 1, seen
+    assert [b for n, b in seen if n in ("jit_ask", "jit_tell")] == [True, True], seen
+    again = tune(fresh, method="cmaes", cmaes=cfg, seed=2, chunk=1)
+    assert again["best_fitness"] == first["best_fitness"] and again["history"] == first["history"]
+    assert len(seen) == len(names)  # the rerun compiled nothing
+
+
+def test_cmaes_initial_state_has_the_types_a_generation_leaves():
+    """The state a generation starts from has the same leaf types (shape, dtype, weak
+    type) from :func:`tuning.cmaes.init` as from a previous generation's ``tell``: the
+    same ask/tell programs serve every generation."""
+    import jax
+    import jax.numpy as jnp
+
+    from tuning import cmaes
+
+    cfg = CMAESConfig(pop_size=6)
+    s0 = cmaes.init(jax.random.key(1), cfg, 3)
+    s1, _ = cmaes.step(s0, cfg, lambda z: jnp.sum(z**2, axis=1))
+
+    def types(s):
+        return [(v.shape, v.dtype, getattr(v, "weak_type", False)) for v in jax.tree_util.tree_leaves(s)]
+
+    assert types(s0) == types(s1)

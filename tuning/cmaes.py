@@ -26,7 +26,7 @@ import jax.numpy as jnp
 
 from .ga import reflect
 
-__all__ = ["CMAESConfig", "CMAESError", "CMAState", "strategy", "init", "ask", "tell", "step"]
+__all__ = ["CMAESConfig", "CMAESError", "CMAState", "strategy", "check_dim", "init", "ask", "tell", "step"]
 
 
 class CMAESError(ValueError):
@@ -86,14 +86,24 @@ def strategy(cfg: CMAESConfig, dim: int):
     return es, es.default_params.replace(std_init=jnp.asarray(cfg.sigma_init))
 
 
-def init(key, cfg: CMAESConfig, dim: int) -> CMAState:
+def check_dim(cfg: CMAESConfig, dim: int) -> None:
+    """Refuse a ``mean_init`` that does not have ``dim`` entries."""
     if cfg.mean_init is not None and len(cfg.mean_init) != dim:
         raise CMAESError(f"cmaes.mean_init must have {dim} entries (one per setting), got {len(cfg.mean_init)}")
+
+
+def init(key, cfg: CMAESConfig, dim: int) -> CMAState:
+    """The state before the first generation: evosax's CMA-ES state at ``mean_init`` (or
+    the centre), the key carried on, no best candidate yet (fitness ``inf``)."""
+    check_dim(cfg, dim)
     es, params = strategy(cfg, dim)
     key, k0 = jax.random.split(key)
     mean = jnp.full((dim,), 0.5) if cfg.mean_init is None else jnp.asarray(cfg.mean_init, jnp.float64)
-    return CMAState(es=es.init(k0, mean, params), key=key, generation=jnp.zeros((), jnp.int32),
-                    best_z=mean, best_fitness=jnp.asarray(jnp.inf))  # fmt: skip
+    # strongly typed, as tell's outputs are: evosax's init leaves some arrays weakly typed,
+    # and a first ask/tell on them would be a program of its own (compiled twice per run)
+    es_state = jax.tree_util.tree_map(lambda v: jnp.asarray(v, v.dtype), es.init(k0, mean, params))
+    return CMAState(es=es_state, key=key, generation=jnp.zeros((), jnp.int32), best_z=jnp.asarray(mean, jnp.float64),
+                    best_fitness=jnp.asarray(jnp.inf, jnp.float64))  # fmt: skip
 
 
 def ask(state: CMAState, cfg: CMAESConfig):

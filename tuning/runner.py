@@ -179,6 +179,7 @@ def _records(recs: list[dict]) -> dict:
 _GA_ASK = programs.jit(ga_mod.ask, static_argnames="cfg")
 _GA_TELL = programs.jit(lambda s, c, f, k: (lambda n: (n, ga_mod.record(n)))(ga_mod.tell(s, c, f, k)))
 _GA_RECORD = programs.jit(ga_mod.record)
+_CMA_INIT = programs.jit(cma_mod.init, static_argnames=("cfg", "dim"))  # op by op: ~1.3 s of a cold run
 _CMA_ASK = programs.jit(cma_mod.ask, static_argnames="cfg")
 _CMA_TELL = programs.jit(cma_mod.tell, static_argnames="cfg")
 
@@ -239,9 +240,21 @@ def _cmaes(problem: Problem, cfg: cma_mod.CMAESConfig, key) -> Method:
     # that differ in generations or mean_init share their programs
     step_cfg = dataclasses.replace(cfg, generations=0, mean_init=None)
     ask, tell = (lambda s: _CMA_ASK(s, step_cfg)), (lambda s, z, f, pend: _CMA_TELL(s, step_cfg, z, f, pend))
-    template = cma_mod.init(key, cfg, problem.dim)
+    cma_mod.check_dim(cfg, problem.dim)  # before the program is made
+    template = _CMA_INIT(key, dataclasses.replace(cfg, generations=0), problem.dim)
+
+    def prepare():
+        """The generation's programs (ask, tell, the population's design), compiled in the
+        background while the first rollouts compile (as the GA's: :func:`_ga`); arrays of
+        zeros of the shapes and dtypes ``chunk`` passes."""
+        p, d = cfg.pop_size, problem.dim
+        _CMA_ASK.prepare(template, step_cfg)
+        _CMA_TELL.prepare(template, step_cfg, np.zeros((p, d)), np.zeros(p), (np.zeros((p, d)), template.es,
+                          template.key, template.key))  # fmt: skip
+        problem.prepare(p)
 
     def start():
+        prepare()
         f0 = problem.fitness(template.best_z[None])[0]
         return (template._replace(best_fitness=jnp.asarray(f0)), {"best": [f0], "mean": [f0]}, m,
                 problem.computed(1))  # fmt: skip
