@@ -102,8 +102,8 @@ def init(key, cfg: CMAESConfig, dim: int) -> CMAState:
     # strongly typed, as tell's outputs are: evosax's init leaves some arrays weakly typed,
     # and a first ask/tell on them would be a program of its own (compiled twice per run)
     es_state = jax.tree_util.tree_map(lambda v: jnp.asarray(v, v.dtype), es.init(k0, mean, params))
-    return CMAState(es=es_state, key=key, generation=jnp.zeros((), jnp.int32), best_z=jnp.asarray(mean, jnp.float64),
-                    best_fitness=jnp.asarray(jnp.inf, jnp.float64))  # fmt: skip
+    return CMAState(es=es_state, key=key, generation=jnp.zeros((), jnp.int32),
+                    best_z=jnp.asarray(mean, jnp.float64), best_fitness=jnp.asarray(jnp.inf, jnp.float64))
 
 
 def ask(state: CMAState, cfg: CMAESConfig):

@@ -240,13 +240,13 @@ def _cmaes(problem: Problem, cfg: cma_mod.CMAESConfig, key) -> Method:
     # that differ in generations or mean_init share their programs
     step_cfg = dataclasses.replace(cfg, generations=0, mean_init=None)
     ask, tell = (lambda s: _CMA_ASK(s, step_cfg)), (lambda s, z, f, pend: _CMA_TELL(s, step_cfg, z, f, pend))
-    cma_mod.check_dim(cfg, problem.dim)  # before the program is made
+    cma_mod.check_dim(cfg, problem.dim)  # here: a stored program is loaded untraced, without init's check
     template = _CMA_INIT(key, dataclasses.replace(cfg, generations=0), problem.dim)
 
     def prepare():
         """The generation's programs (ask, tell, the population's design), compiled in the
-        background while the first rollouts compile (as the GA's: :func:`_ga`); arrays of
-        zeros of the shapes and dtypes ``chunk`` passes."""
+        background while the first rollouts compile (as the GA's: :func:`_ga`), for the
+        initial state and arrays of zeros of the shapes and dtypes ``chunk`` passes."""
         p, d = cfg.pop_size, problem.dim
         _CMA_ASK.prepare(template, step_cfg)
         _CMA_TELL.prepare(template, step_cfg, np.zeros((p, d)), np.zeros(p), (np.zeros((p, d)), template.es,
