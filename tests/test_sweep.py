@@ -35,7 +35,8 @@ def test_a_prepared_replay_compiles_beside_the_sweep_and_replays_it_bitwise(tmp_
     idx = [0, 7, 40]
     with pytest.raises(ValueError, match="n .* must be an integer >= 1, got 0"):
         prepare_replay(cl, p, dist, 0, **kw)
-    assert prepare_replay(cl, p, dist, len(idx), **kw) and not prepare_replay(cl, p, dist, len(idx), **kw)
+    # prepared for one sample more than replayed (a summary without a worst sample): the same program
+    assert prepare_replay(cl, p, dist, len(idx) + 1, **kw) and not prepare_replay(cl, p, dist, len(idx), **kw)
     run_sweep(cl, p, dist, n=48, chunk=48, block=48, out=tmp_path, plot=False, seed=11, **kw)
     assert [t.startswith(programs.PREPARE_THREAD) for t in seen] == [False, True]  # the sweep's, then the replay's
     reps = replay_samples(cl, p, dist, idx, seed=11, **kw)

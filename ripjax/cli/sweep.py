@@ -256,7 +256,7 @@ def _sweep_replay_write(args, model, cl, dist, rec_path, run_sweep, job) -> int:
     from ..distributions import DistributionError
     from ..sweep import SweepInterrupted
 
-    if ((args.out is not None and not args.no_trajectories) or rec_path is not None) and (args.process_id or 0) == 0:
+    if (_wants_npz(args) or rec_path is not None) and (args.process_id or 0) == 0:
         from ..sweep.replay import ROLES, prepare_replay
 
         # the best/median/worst replay's program compiles beside the sweep's (_replay_and_record)
@@ -299,10 +299,15 @@ def _sweep_replay_write(args, model, cl, dist, rec_path, run_sweep, job) -> int:
     return 0
 
 
+def _wants_npz(args) -> bool:
+    """Whether the best, median and worst trajectories are saved (``--out``, not ``--no-trajectories``)."""
+    return args.out is not None and not args.no_trajectories
+
+
 def _replay_and_record(args, res, cl, model, dist, rec_path) -> None:
     """The best, median and worst samples re-simulated with their trajectories: saved as
     ``.npz`` in ``--out`` and recorded for Rerun (``--rerun``)."""
-    want_npz = args.out is not None and not args.no_trajectories
+    want_npz = _wants_npz(args)
     if want_npz or rec_path is not None:
         from ..sweep import save_best_median_worst
 

@@ -96,8 +96,12 @@ def _replay_map(closed_loop, model, dist, seed, duration, dt, dtype, save_every)
 
 
 def _prepared(closed_loop, model, dist, n, duration, dt, dtype, save_every):
-    """The key of :func:`prepare_replay`'s job (the same objects, the same settings)."""
-    return ("replay_samples", id(closed_loop), id(model), id(dist), n, float(duration), float(dt), dtype, save_every)
+    """The key of :func:`prepare_replay`'s job (the same objects, the same settings, the same
+    program: ``n`` samples run in blocks of :data:`~ripjax.sweep.runner.ALIGN`, so a replay
+    of fewer samples than prepared, e.g. a summary without a worst sample, takes it too)."""
+    blocks = -(-int(n) // ALIGN)
+    return ("replay_samples", id(closed_loop), id(model), id(dist), blocks, float(duration), float(dt), dtype,
+            save_every)
 
 
 def _compile_replay(closed_loop, model, dist, n, duration, dt, dtype, save_every):
