@@ -29,7 +29,7 @@ before/after table comes from one run on one machine.
 
 Usage::
 
-    python experiments/bench_latency.py                        # the four commands (minutes)
+    python experiments/bench_latency.py                        # the commands (minutes)
     python experiments/bench_latency.py --baseline /tmp/before # with a before column
     python experiments/bench_latency.py --baseline /tmp/before --repeat 3  # medians of 3 runs each
     python experiments/bench_latency.py --quick                # --help and params (a test runs it)
@@ -59,6 +59,7 @@ COMMANDS = {
     "help": ["--help"],
     "simulate": ["simulate", "--controller", "energy+lqg", "--preset", "rotpen", "--json"],
     "tune": ["tune", "--out", "{out}"],
+    "tune-cmaes": ["tune", "--method", "cmaes", "--out", "{out}"],
     "sweep": ["sweep", "--controller", "l1-lqg", "--preset", "rotpen", "--dist-preset", "thesis",
               "--n", "10000", "--out", "{out}"],  # fmt: skip
 }
