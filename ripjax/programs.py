@@ -290,6 +290,7 @@ def from_bytes(blob: bytes, device):
         import jax
 
         t0 = time.perf_counter()
+        _lapack_ready()
         payload, in_tree, out_tree, options = pickle.loads(blob)
         unloaded, args_info, no_kwargs = _reader()(io.BytesIO(payload), device, options).load()
         out = jax.stages.Compiled(unloaded.load(), [], in_tree.unflatten(args_info), out_tree, no_kwargs=no_kwargs)
@@ -299,6 +300,18 @@ def from_bytes(blob: bytes, device):
         return out
     except Exception:
         return None
+
+
+@functools.cache
+def _lapack_ready() -> None:
+    """Initialize jaxlib's LAPACK kernels (their pointers into SciPy's LAPACK). JAX does
+    it when it lowers a linear-algebra operation; a program loaded untraced skips that,
+    and its first LAPACK call (``eigh`` in CMA-ES's ask, a solve) jumped to a null
+    pointer: a warm ``ripjax tune --method cmaes`` crashed with a segmentation fault.
+    JAX's own deserialization of exported programs does the same (``jax.export``)."""
+    from jax._src.lax import linalg
+
+    linalg.initialize_lapack()
 
 
 @functools.cache

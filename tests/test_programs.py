@@ -157,6 +157,40 @@ def test_a_second_process_loads_the_program_without_tracing_it(tmp_path):
     assert second["out"] == first["out"]
 
 
+_LAPACK_SCRIPT = r"""
+import dataclasses, json, sys
+import jax, numpy as np
+jax.config.update("jax_compilation_cache_dir", sys.argv[1])
+import ripjax
+from tuning.cmaes import CMAESConfig
+from tuning.runner import _CMA_ASK, _CMA_INIT  # stored programs; ask has a LAPACK call (eigh)
+traces = []
+jax.monitoring.register_event_duration_secs_listener(  # the two programs' traces (not the key's)
+    lambda e, d, fun_name="", **kw: traces.append(fun_name)
+    if e == "/jax/core/compile/jaxpr_trace_duration" and fun_name in ("init", "ask") else None)
+cfg = CMAESConfig(pop_size=5)
+z, _ = _CMA_ASK(_CMA_INIT(jax.random.key(4), cfg, 3), dataclasses.replace(cfg, mean_init=None))
+print(json.dumps({"traces": len(traces), "out": np.asarray(z).tolist()}))
+"""
+
+
+def test_a_program_calling_lapack_runs_when_loaded_untraced(tmp_path):
+    """A stored program with a LAPACK call (CMA-ES's ask: ``eigh``) loaded by a fresh
+    process that traces nothing: JAX initializes jaxlib's LAPACK kernels only when it
+    lowers such an operation, so the load must (a warm ``ripjax tune --method cmaes``
+    crashed with a segmentation fault before). The second process's candidates are the first's."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    runs = []
+    for _ in range(2):
+        r = subprocess.run([sys.executable, "-c", _LAPACK_SCRIPT, str(tmp_path / "cache")], env=env,
+                           capture_output=True, text=True, timeout=300)  # fmt: skip
+        assert r.returncode == 0, (r.returncode, r.stderr[-3000:])
+        runs.append(json.loads(r.stdout.strip().splitlines()[-1]))
+    assert runs[0]["traces"] >= 1 and runs[1]["traces"] == 0, runs  # the second loaded it from the store
+    assert runs[1]["out"] == runs[0]["out"]
+
+
 def test_a_loaded_program_is_the_same_binary_as_a_traced_one(store):
     """In one process: the store's bytes loaded for a device run bitwise like the program
     compiled from the trace; a truncated entry is traced again and rewritten whole."""
