@@ -189,7 +189,7 @@ class _Carry(NamedTuple):
     """
 
     xs: tuple  # state (theta, theta_dot, alpha, alpha_dot), frozen once diverged
-    cstate: Any
+    cstate: tuple  # the controller state's leaves, a vector leaf as a tuple of scalars (_ControllerLayout)
     acc: tuple  # 6 integrals, u_energy, u_max, theta_max, t_last_out
     t_div: Any  # time of divergence, +inf while the rollout is live
     u_prev: Any  # input applied over the last sample
@@ -231,6 +231,31 @@ def _shared_flag(flag, dtype):
     return jnp.sqrt(jnp.where(flag, jnp.ones((), dtype), jnp.zeros((), dtype)))
 
 
+class _ControllerLayout(NamedTuple):
+    """How the controller state is carried: its leaves, each vector leaf (e.g. a Kalman
+    filter's ``(4,)`` estimate) as a tuple of scalars.
+
+    Batched, a ``(4,)`` leaf is a ``(B, 4)`` array whose lanes are 4 numbers apart in
+    memory; as 4 leaves of ``(B,)`` each kernel reads and writes contiguous lanes (a
+    structure of arrays, as the plant state ``xs``). The controller sees its own tree.
+    """
+
+    treedef: Any
+    vector: tuple  # per leaf: whether it is carried as a tuple of scalars
+
+    @staticmethod
+    def of(cstate) -> "_ControllerLayout":
+        leaves, treedef = jax.tree_util.tree_flatten(cstate)
+        return _ControllerLayout(treedef, tuple(jnp.ndim(v) == 1 for v in leaves))
+
+    def carried(self, cstate) -> tuple:
+        leaves = jax.tree_util.tree_leaves(cstate)
+        return tuple(tuple(v[i] for i in range(v.shape[0])) if vec else v for v, vec in zip(leaves, self.vector))
+
+    def state(self, carried: tuple):
+        return self.treedef.unflatten([jnp.stack(v) if vec else v for v, vec in zip(carried, self.vector)])
+
+
 def _cast_floating(tree, dtype):
     """Floating leaves of ``tree`` cast to ``dtype``; other leaves (integers, keys) as they are."""
 
@@ -264,9 +289,11 @@ def _simulate(
     x0 = jnp.asarray(x0, dtype)
     xs0 = state_to_tuple(x0)
     zero = jnp.zeros((), dtype)
+    cstate0 = controller.init(gains, x0)
+    layout = _ControllerLayout.of(cstate0)
     carry0 = _Carry(
         xs=xs0,
-        cstate=controller.init(gains, x0),
+        cstate=layout.carried(cstate0),
         acc=(zero,) * 9 + (zero,),  # 6 integrals, u_energy, u_max, theta_max, t_last_out
         t_div=jnp.asarray(jnp.inf, dtype),
         u_prev=zero,
@@ -316,7 +343,7 @@ def _simulate(
         else:
             y = measure(sensor, x, jax.random.fold_in(key, i_tick))
         t = jnp.asarray(t, dtype)
-        u, cstate = controller.step(gains, c.cstate, Observation(x=x, y=y, u_prev=c.u_prev), t)
+        u, cstate = controller.step(gains, layout.state(c.cstate), Observation(x=x, y=y, u_prev=c.u_prev), t)
         u = jnp.asarray(u, dtype)
         u_app = _applied(cfg, params, u)
         rec = controller.record(cstate)
@@ -326,7 +353,7 @@ def _simulate(
         held = engaged & (t + cfg.ctrl_dt - since >= cfg.engage_hold - 0.5 * cfg.dt)
         t_sw = jnp.where(jnp.isinf(c.t_swingup) & held, since, c.t_swingup)
         u_old = c.u_prev
-        c = c._replace(cstate=cstate, u_prev=u_app, engaged_since=since, t_swingup=t_sw, mode=mode)
+        c = c._replace(cstate=layout.carried(cstate), u_prev=u_app, engaged_since=since, t_swingup=t_sw, mode=mode)
         for j in range(cfg.ctrl_every):  # the plant's input delay: the old command first
             c = plant_step(c, delayed_input(u_old, u_app, j, dt, params.delay), i_tick * cfg.ctrl_every + j)
         return c, (t, x, u_app, rec)

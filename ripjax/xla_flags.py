@@ -30,10 +30,11 @@ What the options do to speed is measured side by side by ``experiments/bench_eng
 (``docs/speed.md``): small batches (one rollout, a tuner's population) run faster, up to
 about twice; large ones about the same; commands compile less. The loop's one kernel
 runs on one core: a large batch on a single XLA device loses XLA's intra-op threads (one
-device per core, :mod:`ripjax.parallel`, is the fast path). Float64 batches of rollouts
-are bitwise the same with and without them (a lone rollout's scalar code can differ by
-round-off, -O2); float32 ones differ by round-off (another code generator), which
-``tests/test_xla_flags.py`` bounds.
+device per core, :mod:`ripjax.parallel`, is the fast path). Results differ by round-off
+(another code generator; a lone rollout's scalar code at -O2), which
+``tests/test_xla_flags.py`` bounds: float64 batches within 1e-12 (measured 1.5e-14 in an
+LQG's IAE: its Kalman filter's products, written out, round differently in XLA's newer
+code generator), float32 ones more.
 
 XLA reads ``XLA_FLAGS`` once, when JAX creates its backend. So ripjax adds the options to
 ``os.environ["XLA_FLAGS"]`` (:func:`apply`) at the first ``import jax`` after ``import

@@ -264,3 +264,44 @@ def test_bad_x0_shape(qube2):
     ctrl, gains = _sine(1.0)
     with pytest.raises(ValueError, match="x0 must have shape"):
         rollout(qube2, ctrl, gains, jnp.zeros(3), RolloutConfig(duration=1.0))
+
+
+def test_the_controller_gets_its_own_state_tree_back(qube2):
+    """The engine carries a vector leaf of the controller state as scalars
+    (``engine._ControllerLayout``); the controller must see its tree as it returned it:
+    vectors, a matrix, an integer and a flag, updated tick by tick, batched or not."""
+    from typing import NamedTuple
+
+    class S(NamedTuple):
+        v: jnp.ndarray  # (3,)
+        m: jnp.ndarray  # (2, 2)
+        n: jnp.ndarray  # int32
+        flag: jnp.ndarray  # bool
+        nested: tuple
+
+    def init(gains, x0):
+        z = jnp.zeros((), x0.dtype)
+        return S(v=jnp.zeros(3, x0.dtype), m=jnp.eye(2, dtype=x0.dtype), n=jnp.zeros((), jnp.int32),
+                 flag=jnp.zeros((), bool), nested=(jnp.zeros(2, x0.dtype), z))  # fmt: skip
+
+    def step(gains, s, obs, t):
+        assert s.v.shape == (3,) and s.m.shape == (2, 2) and s.n.dtype == jnp.int32 and s.nested[0].shape == (2,)
+        s = S(v=s.v + jnp.array([1.0, 2.0, 3.0], s.v.dtype), m=s.m @ jnp.array([[1.0, 1.0], [0.0, 1.0]], s.m.dtype),
+              n=s.n + 1, flag=~s.flag, nested=(s.nested[0] - 1.0, s.nested[1] + 0.5))  # fmt: skip
+        return jnp.zeros((), obs.x.dtype), s
+
+    def record(s):
+        return {"v2": s.v[2], "m01": s.m[0, 1], "n": s.n, "flag": s.flag, "n1": s.nested[0][1], "h": s.nested[1]}
+
+    ctrl = Controller(init, step, record, name="counter")
+    cfg = RolloutConfig(duration=0.1, ctrl_every=2, save_every=1)
+    k = np.arange(1, 51)  # after tick k
+    for res in (rollout(qube2, ctrl, (), X_NEAR_UP, cfg),
+                jax.tree_util.tree_map(lambda v: v[1], rollout_batch(qube2, ctrl, (), jnp.stack([X_NEAR_UP] * 3), cfg))):
+        e = {n: np.asarray(v) for n, v in res.trajectory.extra.items()}
+        np.testing.assert_array_equal(e["v2"], 3.0 * k)
+        np.testing.assert_array_equal(e["m01"], k)  # [[1, 1], [0, 1]]^k has k in its corner
+        np.testing.assert_array_equal(e["n"], k)
+        np.testing.assert_array_equal(e["flag"], k % 2 == 1)
+        np.testing.assert_array_equal(e["n1"], -k)
+        np.testing.assert_array_equal(e["h"], 0.5 * k)

@@ -1,6 +1,6 @@
 """ripjax.xla_flags: the XLA options for CPU, how they join ``XLA_FLAGS``, that XLA
 honours them (a rollout's time loop is one kernel), and what they change in results
-(float64 nothing, float32 round-off), against a process run with XLA's defaults."""
+(round-off: float64 at 1e-12 at most, float32 more), against a process run with XLA's defaults."""
 
 import json
 import os
@@ -113,13 +113,17 @@ def both():
 
 @pytest.mark.skipif(not xf.JAXLIB[0] <= tuple(int(v) for v in __import__("jaxlib").__version__.split(".")[:2])
                     < xf.JAXLIB[1], reason="jaxlib outside ripjax.xla_flags.JAXLIB")  # fmt: skip
-def test_the_time_loop_is_one_kernel_and_float64_batches_are_bitwise_the_default(both):
+def test_the_time_loop_is_one_kernel_and_float64_batches_agree_with_the_default_to_round_off(both):
     on, off = both
     assert YNN in on["XLA_FLAGS"] and FE in on["XLA_FLAGS"] and THRESHOLD in on["XLA_FLAGS"]
     assert YNN not in off["XLA_FLAGS"] and FE not in off["XLA_FLAGS"]
     assert on["one_kernel"] and not off["one_kernel"]  # fails if XLA stops honouring the options
     for name in ("lqg", "energy+lqg"):
-        assert on[f"{name}/float64"] == off[f"{name}/float64"], name
+        # float64: round-off of another code generator at most (the LQG's written-out Kalman
+        # products, controllers.lqg._matvec: measured 1.5e-14 relative in IAE, 2e-15 in x_final)
+        for k in ("iae_alpha", "x_final"):
+            a, b = (np.asarray(d[f"{name}/float64"][k]) for d in (on, off))
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12, err_msg=f"{name} {k}")
         # float32: another code generator's round-off, nothing more
         a, b = (np.asarray(d[f"{name}/float32"]["iae_alpha"]) for d in (on, off))
         np.testing.assert_allclose(a, b, rtol=2e-4 if name == "lqg" else 5e-3, err_msg=name)  # measured 2.9e-5, 0

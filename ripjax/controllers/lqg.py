@@ -229,13 +229,37 @@ def lqg_gains(design: LqrDesign, Vd=THESIS_VD, Vn=THESIS_VN) -> dict:
 
 def lqg_estimate(gains, cstate: LqgState, obs):
     """One Kalman filter sample: the updated estimate of the error state."""
-    y = jnp.stack([obs.y[0] - gains["theta_ref"], wrap_angle(obs.y[1] - jnp.pi)])
-    e_prior = gains["Ad"] @ cstate.e_hat + gains["Bd"] * obs.u_prev
-    innov = y - gains["C"] @ e_prior
-    innov = innov.at[1].set(wrap_angle(innov[1]))
-    e_post = e_prior + gains["L"] @ innov
-    e_first = jnp.stack([y[0], 0.0, y[1], 0.0]).astype(e_post.dtype)
-    return jnp.where(cstate.started, e_post, e_first)
+    y = (obs.y[0] - gains["theta_ref"], wrap_angle(obs.y[1] - jnp.pi))
+    e_prior = _plus(_matvec(gains["Ad"], _entries(cstate.e_hat)), _entries(gains["Bd"] * obs.u_prev))
+    c_e = _matvec(gains["C"], e_prior)
+    innov = (y[0] - c_e[0], wrap_angle(y[1] - c_e[1]))
+    e_post = _plus(e_prior, _matvec(gains["L"], innov))
+    e_first = (y[0], 0.0, y[1], 0.0)
+    return jnp.stack([jnp.where(cstate.started, a, jnp.asarray(b, a.dtype)) for a, b in zip(e_post, e_first)])
+
+
+def _entries(v) -> tuple:
+    """A vector's entries, as a tuple of scalars."""
+    return tuple(v[i] for i in range(v.shape[0]))
+
+
+def _plus(a: tuple, b: tuple) -> tuple:
+    return tuple(x + y for x, y in zip(a, b))
+
+
+def _matvec(m, v: tuple) -> tuple:
+    """``m @ v`` written out, entry by entry (``v`` a tuple of scalars).
+
+    Batched, each entry is one elementwise expression over the lanes, fused with what
+    reads it, where ``@`` is a small matrix product of its own over ``(B, n)`` rows. With
+    the engine's structure-of-arrays carry (``ripjax.engine._ControllerLayout``) a rollout
+    step on CPU took, one device, 2048 lanes, interleaved (2026-12-22): LQG 33.2/31.6 ->
+    23.9/27.5 ns per lane-step in float32, 56.4/58.3 -> 54.8/51.9 in float64; L1-LQG
+    44.4/43.8 -> 29.9/29.6 in float32, 71.5/71.0 -> 65.1/64.5 in float64. The sum runs in
+    column order, so it rounds differently from ``@`` (and from itself in another XLA
+    code generator, ``tests/test_xla_flags.py``).
+    """
+    return tuple(sum((m[i, j] * v[j] for j in range(1, len(v))), m[i, 0] * v[0]) for i in range(m.shape[0]))
 
 
 @functools.cache
@@ -248,7 +272,7 @@ def lqg_controller() -> Controller:
     def step(gains, cstate, obs, t):
         del t
         e_hat = lqg_estimate(gains, cstate, obs)
-        u = -jnp.dot(gains["K"], e_hat)
+        u = -_matvec(gains["K"][None], _entries(e_hat))[0]
         return u, LqgState(e_hat=e_hat, started=jnp.ones((), bool))
 
     def record(cstate):
