@@ -161,7 +161,7 @@ class Pending:
         self.futures, self.b = futures, b
 
     def result(self):
-        host = [jax.tree_util.tree_map(lambda v: np.asarray(v).reshape((-1,) + v.shape[2:]), f.result())
+        host = [jax.tree_util.tree_map(lambda v: np.asarray(v).reshape((v.shape[0] * v.shape[1],) + v.shape[2:]), f.result())
                 for f in self.futures]  # fmt: skip
         return jax.tree_util.tree_map(lambda *v: np.concatenate(v)[: self.b], *host)
 
@@ -287,7 +287,7 @@ def device_map(fn, batched, shared=(), **kw):
         per, n_blk = plan(b, 1, kw.get("block", BLOCK), kw.get("lanes", ALIGN))
         idx = np.minimum(np.arange(per), b - 1).reshape(n_blk, -1)
         out = _program(fn, n_blk)(jax.tree_util.tree_map(lambda v: v[idx], batched), shared)
-        return jax.tree_util.tree_map(lambda v: v.reshape((-1,) + v.shape[2:])[:b], out)
+        return jax.tree_util.tree_map(lambda v: v.reshape((v.shape[0] * v.shape[1],) + v.shape[2:])[:b], out)
     return DeviceMap(fn, batched, shared, **kw).start(batched).result()
 
 

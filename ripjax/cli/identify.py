@@ -105,6 +105,13 @@ def _write_atomic(path: Path, data: bytes | str) -> None:
 
 def run(args) -> int:
     import json
+    import warnings
+
+    from ..parallel import set_host_device_count
+
+    with warnings.catch_warnings():  # too late where JAX already runs in this process (tests): keep its devices
+        warnings.simplefilter("ignore")
+        set_host_device_count()
 
     from ..identify import FitConfig, identify, split_logs
     from ..identify.report import heldout_csv, posterior_toml, prediction_windows, report_dict, report_markdown

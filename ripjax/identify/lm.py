@@ -31,8 +31,10 @@ Why hand-written rather than ``optimistix.LevenbergMarquardt`` or
 residuals depend on ``z`` and on its own ``x_s`` only, so the normal equations are solved
 by eliminating the 4x4 blocks (a Schur complement): one small dense solve in ``z`` plus
 ``S`` 4x4 solves, instead of a dense problem in ``n_z + 4 S`` unknowns (1 200 for three 10 s
-logs at 100 ms segments). The per-segment Jacobians come from one jitted, vmapped
-``jax.jacfwd``; the few dozen iterations run on the host.
+logs at 100 ms segments). The per-segment residuals and Jacobians (``jax.jacfwd``) are one
+program mapped over the segments on every local device
+(:func:`ripjax.parallel.device_map`: on CPU one device per core where the command set
+them up, ``ripjax identify`` does); the few dozen iterations run on the host.
 
 Uncertainty. Two estimates of the covariance of ``z``, both with the initial states
 profiled out (:math:`B = H_{zz} - \sum_s H_{zx_s} H_{x_s x_s}^{-1} H_{x_s z}`):
@@ -62,6 +64,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..parallel import device_map
 from ..params import PlantParams
 from .segments import Segments, predict_segment
 from .space import FitSpace
@@ -201,26 +204,39 @@ def _programs(static: tuple, ts: float, n_sub: int):
         rho = jnp.where(a <= c, 0.5 * r * r, c * a - 0.5 * c * c)
         return w, rho
 
-    @jax.jit
-    def cost(base, z, X, V, Y, sigma, c):  # noqa: D401 - the robust cost only
-        r = jax.vmap(resid, in_axes=(None, None, 0, 0, 0, None))(base, z, X, V, Y, sigma)
+    def cost_one(sample, shared):  # one segment's robust cost
+        x0, v, y = sample
+        base, z, sigma, c = shared
+        r = resid(base, z, x0, v, y, sigma)
         r = jnp.where(jnp.isfinite(r), r, 1e6)
         return jnp.sum(huber(r, c)[1])
 
-    @jax.jit
-    def linear(base, z, X, V, Y, sigma):
-        def one(x0, v, y):
-            r = resid(base, z, x0, v, y, sigma)
-            jz, jx = jax.jacfwd(resid, argnums=(1, 2))(base, z, x0, v, y, sigma)
-            return r, jz, jx
+    def linear_one(sample, shared):  # one segment's residuals and Jacobians in z and x0
+        x0, v, y = sample
+        base, z, sigma = shared
+        r = resid(base, z, x0, v, y, sigma)
+        jz, jx = jax.jacfwd(resid, argnums=(1, 2))(base, z, x0, v, y, sigma)
+        return r, jz, jx
 
-        return jax.vmap(one)(X, V, Y)
+    key = ("ripjax.identify.lm", static, ts, n_sub)
+
+    def cost(base, z, X, V, Y, sigma, c):  # noqa: D401 - the robust cost only
+        shared = (base, jnp.asarray(z), jnp.asarray(sigma), jnp.asarray(c, jnp.float64))
+        return float(np.sum(device_map(cost_one, _host(X, V, Y), shared, key=key + ("cost",))))
+
+    def linear(base, z, X, V, Y, sigma):
+        return device_map(linear_one, _host(X, V, Y), (base, jnp.asarray(z), jnp.asarray(sigma)), key=key + ("linear",))
 
     @jax.jit
     def predict(base, z, X, V):
         return jax.vmap(lambda x0, v: predict_segment(params_of(base, z), x0, v, ts, n_sub))(X, V)
 
     return cost, linear, predict
+
+
+def _host(*arrays):
+    """The per-segment inputs as NumPy (float64), as :func:`ripjax.parallel.device_map` splits them."""
+    return tuple(np.asarray(a, np.float64) for a in arrays)
 
 
 def _static(space: FitSpace) -> tuple:
