@@ -316,11 +316,10 @@ def test_a_failed_line_search_is_not_convergence(qube2):
     logs = [synthetic_log(truth, 3, duration=0.6)[0]]
     space = fit_space(qube2, ("b_p", "k_t"))
     seg = make_segments(logs, 50)
-    cost, linear, pred = lm._programs(lm._static(space), 2e-3, 2)
-    never = (lambda *a: jnp.inf, linear, pred)
-    base = jax.tree_util.tree_map(lambda v: jnp.asarray(v, jnp.float64), space.base)
-    z, X, _, n, converged, reason = lm._lm(never, base, space, space.z0(), lm.initial_states(seg, 2e-3), seg,
-                                            jnp.full(2, 1e-3), 3.0, 10, 1e-8, False, [])
+    (part,) = lm._make_parts([(space, seg, 2e-3, np.arange(space.n))], space.n, lm.FitConfig(n_sub=2))
+    never = part._replace(progs=(lambda *a: jnp.inf,) + part.progs[1:])
+    z, X, _, n, converged, reason = lm._lm([never], space, space.z0(), lm.initial_states(seg, 2e-3),
+                                            [np.full(2, 1e-3)], 3.0, 10, 1e-8, False, [])
     assert not converged and "line search failed" in reason
 
 
@@ -344,7 +343,7 @@ def test_sandwich_scores_are_psi_of_the_residual():
     lin, (jz, jx, r) = _random_lin(11, n_seg=8)
     r = r.copy()
     r[2, 3], r[5, 0] = 40.0, -25.0  # outliers
-    lin = dict(r=r, jz=jz, jx=jx)
+    lin = dict(r=[r], jz=[jz], jx=[jx])
     c = 3.0
     _, _, cov_sw = _covariances(lin, c, n_unknowns=3 + 32)
     psi, dpsi = np.clip(r, -c, c), (np.abs(r) <= c).astype(float)

@@ -69,7 +69,7 @@ from ..params import PlantParams
 from .segments import Segments, predict_segment
 from .space import FitSpace
 
-__all__ = ["FitConfig", "FitResult", "fit", "fit_multistart", "spread_starts", "newton_decrement", "initial_states", "fit_states", "predict_segments", "default_n_sub"]
+__all__ = ["FitConfig", "FitResult", "fit", "fit_joint", "fit_multistart", "spread_starts", "newton_decrement", "initial_states", "fit_states", "predict_segments", "default_n_sub"]
 
 HUBER = 3.0
 
@@ -114,6 +114,7 @@ class FitResult(NamedTuple):
     reason: str = ""  # why the iterations stopped
     decrement: float = float("nan")  # Newton decrement at the solution (final noise scale)
     starts: dict | None = None  # multi-start summary (fit_multistart), None for one start
+    groups: tuple | None = None  # fit_joint: each group's PlantParams (``params`` is the first's); None otherwise
 
     @property
     def se_z(self) -> np.ndarray:
@@ -127,7 +128,7 @@ class FitResult(NamedTuple):
         return np.where(np.isfinite(c), c, 0.0)
 
     def values(self) -> dict[str, float]:
-        return {f: float(getattr(self.params, f)) for f in self.space.fields}
+        return {f: float(v) for f, v in zip(self.space.fields, self.space.from_z(self.z))}
 
     def intervals(self, level: float = 0.95) -> dict[str, tuple[float, float]]:
         """Confidence intervals per field on the natural scale (log fields: asymmetric)."""
@@ -283,11 +284,74 @@ def _blocks(r, jz, jx, w):
     )  # fmt: skip
 
 
-def _linearize(lin_f, base, z, X, V, Y, sigma, c):
-    r, jz, jx = (np.asarray(a) for a in lin_f(base, jnp.asarray(z), jnp.asarray(X), V, Y, sigma))
-    w, rho, _ = _huber_np(r, c)
-    out = _blocks(r, jz, jx, w)
-    out["cost"], out["jz"], out["jx"] = float(rho.sum()), jz, jx
+class _Part(NamedTuple):
+    """One group of segments of a fit: its own sample time, programs and (sub)space.
+
+    ``idx``: positions of the part's fields (``space.fields``) in the fit's ``z``;
+    ``rows``: its segments in the fit's stacked initial states ``X``."""
+
+    space: FitSpace
+    seg: Segments
+    ts: float
+    n_sub: int
+    idx: np.ndarray
+    rows: slice
+    progs: tuple
+    base: PlantParams
+
+
+def _make_parts(groups, k: int, cfg: FitConfig) -> list:
+    """``groups``: ``[(space, seg, ts, idx)]`` -> :class:`_Part` s (segments stacked in order)."""
+    parts, row = [], 0
+    for space, seg, ts, idx in groups:
+        n_sub = cfg.n_sub or default_n_sub(ts)
+        base = jax.tree_util.tree_map(lambda v: jnp.asarray(v, jnp.float64), space.base)
+        idx = np.asarray(idx, dtype=int).reshape(-1)
+        if idx.size and (idx.min() < 0 or idx.max() >= k):
+            raise ValueError(f"a part's field index {idx.tolist()} is outside the fit's {k} fields")
+        parts.append(_Part(space, seg, float(ts), int(n_sub), idx, slice(row, row + seg.n),
+                           _programs(_static(space), float(ts), int(n_sub)), base))
+        row += seg.n
+    return parts
+
+
+def _cost(parts, z, X, sigmas, c) -> float:
+    """The robust cost summed over the parts."""
+    return sum(p.progs[0](p.base, z[p.idx], X[p.rows], p.seg.v, p.seg.y, sigmas[i], c) for i, p in enumerate(parts))
+
+
+def _joined(blocks: list) -> dict:
+    """Per-part normal-equation blocks as one system (segments stacked, ``hzz`` summed)."""
+    if len(blocks) == 1:
+        return dict(blocks[0])
+    out = {key: np.concatenate([b[key] for b in blocks]) for key in ("gz", "gx", "hzx", "hxx")}
+    out["hzz"] = sum(b["hzz"] for b in blocks)
+    return out
+
+
+def _scatter(jz, idx, k: int):
+    """A part's Jacobian in its own fields, placed in the fit's ``k`` fields."""
+    if jz.shape[-1] == k and np.array_equal(idx, np.arange(k)):
+        return jz
+    out = np.zeros(jz.shape[:-1] + (k,))
+    out[..., idx] = jz
+    return out
+
+
+def _linearize(parts, z, X, sigmas, c):
+    """Residuals, Jacobians (lists, one entry per part), the joined blocks and the cost."""
+    k = z.shape[0]
+    rs, jzs, jxs, blocks, cost = [], [], [], [], 0.0
+    for i, p in enumerate(parts):
+        r, jz, jx = (np.asarray(a) for a in p.progs[1](p.base, jnp.asarray(z[p.idx]), X[p.rows], p.seg.v, p.seg.y,
+                                                         sigmas[i]))  # fmt: skip
+        jz = _scatter(jz, p.idx, k)
+        w, rho, _ = _huber_np(r, c)
+        blocks.append(_blocks(r, jz, jx, w))
+        rs.append(r), jzs.append(jz), jxs.append(jx)
+        cost += float(rho.sum())
+    out = _joined(blocks)
+    out["r"], out["jz"], out["jx"], out["cost"] = rs, jzs, jxs, cost
     return out
 
 
@@ -366,14 +430,12 @@ STEP_TOL = 1e-6
 DEC_TOL_ROUND = 1e-2
 
 
-def _lm(progs, base, space, z, X, seg, sigma, c, max_iter, tol, fix_z, history, dec_tol=DEC_TOL):
+def _lm(parts, space, z, X, sigmas, c, max_iter, tol, fix_z, history, dec_tol=DEC_TOL):
     """LM iterations; returns ``(z, X, lin, n_iter, converged, reason)``. ``converged`` is
     True only when a convergence test passed (never because a line search failed)."""
-    cost_f, lin_f, _ = progs
     lo, hi = space.z_bounds()
-    V, Y = jnp.asarray(seg.v), jnp.asarray(seg.y)
     lam = 1e-3
-    lin = _linearize(lin_f, base, z, X, V, Y, sigma, c)
+    lin = _linearize(parts, z, X, sigmas, c)
     cur = lin["cost"]
     n_iter, converged, reason = 0, False, f"iteration limit ({max_iter})"
     for n_iter in range(1, max_iter + 1):
@@ -385,7 +447,7 @@ def _lm(progs, base, space, z, X, seg, sigma, c, max_iter, tol, fix_z, history, 
             dz, dx, _ = _solve_step(lin, lam, fix_z, z, lo, hi)
             z_new = np.clip(z + dz, lo, hi)  # dz already respects the box: round-off only
             X_new = X + dx
-            new = float(cost_f(base, jnp.asarray(z_new), jnp.asarray(X_new), V, Y, sigma, c))
+            new = float(_cost(parts, z_new, X_new, sigmas, c))
             if np.isfinite(new) and new < cur:
                 improved = True
                 break
@@ -397,7 +459,7 @@ def _lm(progs, base, space, z, X, seg, sigma, c, max_iter, tol, fix_z, history, 
         z, X, cur = z_new, X_new, new
         history.append(cur)
         lam = max(lam / 3.0, 1e-9)
-        lin = _linearize(lin_f, base, z, X, V, Y, sigma, c)
+        lin = _linearize(parts, z, X, sigmas, c)
         if rel < tol and (fix_z or np.max(np.abs(dz), initial=0.0) < STEP_TOL):
             converged, reason = True, "relative cost decrease below %g over a step below %g" % (tol, STEP_TOL)
             break
@@ -407,47 +469,70 @@ def _lm(progs, base, space, z, X, seg, sigma, c, max_iter, tol, fix_z, history, 
 def fit(space: FitSpace, seg: Segments, ts: float, cfg: FitConfig = FitConfig(), *, x0=None, z0=None) -> FitResult:
     """Fit ``space``'s fields (and every segment's initial state) to ``seg``; see the module
     docstring. ``z0``: the start of the fields in ``z`` (default: ``space``'s base values)."""
-    n_sub = cfg.n_sub or default_n_sub(ts)
-    progs = _programs(_static(space), float(ts), int(n_sub))
-    base = jax.tree_util.tree_map(lambda v: jnp.asarray(v, jnp.float64), space.base)
+    return _fit(space, [(space, seg, ts, np.arange(space.n))], cfg, x0=x0, z0=z0)
+
+
+def fit_joint(space: FitSpace, groups: Sequence, cfg: FitConfig = FitConfig(), *, x0=None, z0=None) -> FitResult:
+    """One fit over groups of segments with their own sample times and fields.
+
+    ``groups``: ``[(part_space, seg, ts, idx)]``: each group's segments ``seg`` at sample
+    time ``ts`` [s] are predicted by ``part_space.params`` of ``z[idx]`` (``idx``: the
+    positions of ``part_space.fields`` among ``space.fields``). Fields shared by groups
+    share an entry of ``z``; a field one group has on its own (its input delay, say) is an
+    entry of its own. Each group gets its own noise scale (``sigma`` of the result:
+    ``(groups, 2)``). ``space`` holds the joint fields' scales and bounds; its ``base`` is
+    not used to predict (each group's is).
+    """
+    if not groups:
+        raise ValueError("fit_joint: give at least one group")
+    return _fit(space, list(groups), cfg, x0=x0, z0=z0)
+
+
+def _fit(space: FitSpace, groups: list, cfg: FitConfig, *, x0=None, z0=None) -> FitResult:
+    parts = _make_parts(groups, space.n, cfg)
     z = space.z0() if z0 is None else np.array(z0, dtype=np.float64)
-    X = initial_states(seg, ts) if x0 is None else np.array(x0, dtype=np.float64)
-    sigma = np.full(2, cfg.sigma0)
+    X = (np.concatenate([initial_states(p.seg, p.ts) for p in parts]) if x0 is None
+         else np.array(x0, dtype=np.float64))  # fmt: skip
+    sigma = [np.full(2, cfg.sigma0) for _ in parts]
     c = cfg.huber
     history: list = []
     # the initial states alone first, with the starting parameters (cheap, and the joint
     # fit then starts near the data)
-    z, X, lin, _, _, _ = _lm(progs, base, space, z, X, seg, jnp.asarray(sigma), c, 20, cfg.tol, True, [])
+    z, X, lin, _, _, _ = _lm(parts, space, z, X, sigma, c, 20, cfg.tol, True, [])
     total, moved = 0, 0.0
     for _ in range(cfg.rounds):
-        z, X, lin, n_it, converged, reason = _lm(progs, base, space, z, X, seg, jnp.asarray(sigma), c,
-                                                 cfg.max_iter, cfg.tol, False, history, DEC_TOL_ROUND)
+        z, X, lin, n_it, converged, reason = _lm(parts, space, z, X, sigma, c, cfg.max_iter, cfg.tol, False, history,
+                                                 DEC_TOL_ROUND)  # fmt: skip
         total += n_it
-        raw = np.asarray(lin["r"]).reshape(seg.n, -1, 2) * sigma
-        new_sigma = np.maximum(1.4826 * np.median(np.abs(raw - np.median(raw, axis=(0, 1))), axis=(0, 1)), 1e-7)
-        moved = float(np.max(np.abs(new_sigma / sigma - 1.0)))
+        new_sigma = []
+        for p, r, sg in zip(parts, lin["r"], sigma):
+            raw = r.reshape(p.seg.n, -1, 2) * sg
+            new_sigma.append(np.maximum(1.4826 * np.median(np.abs(raw - np.median(raw, axis=(0, 1))), axis=(0, 1)), 1e-7))
+        moved = max(float(np.max(np.abs(ns / sg - 1.0))) for ns, sg in zip(new_sigma, sigma))
         sigma = new_sigma
         if moved < 0.02:
             break
     # the fit is the optimum of the cost at the reported noise scale: polish at the final sigma
     # (a few iterations: the optimum moves little with sigma), and test convergence there
-    z, X, lin, n_it, converged, reason = _lm(progs, base, space, z, X, seg, jnp.asarray(sigma), c,
-                                             cfg.max_iter, cfg.tol, False, history)
+    z, X, lin, n_it, converged, reason = _lm(parts, space, z, X, sigma, c, cfg.max_iter, cfg.tol, False, history)
     total += n_it
     if moved >= 0.02:
         reason += f"; the noise scale moved by {moved:.0%} in the last of {cfg.rounds} rounds"
     # final linearization at the solution with the final sigma
-    cost_f, lin_f, _ = progs
-    lin = _linearize(lin_f, base, z, X, jnp.asarray(seg.v), jnp.asarray(seg.y), jnp.asarray(sigma), c)
-    cov, cov_model, cov_sandwich = _covariances(lin, c, n_unknowns=space.n + 4 * seg.n)
+    lin = _linearize(parts, z, X, sigma, c)
+    n_seg = sum(p.seg.n for p in parts)
+    cov, cov_model, cov_sandwich = _covariances(lin, c, n_unknowns=space.n + 4 * n_seg)
     lo, hi = space.z_bounds()
     dec = newton_decrement(lin, np.asarray(z), lo, hi)
+    joint = len(parts) > 1 or parts[0].space is not space
     return FitResult(
-        space=space, z=np.asarray(z), params=space.params(np.asarray(z)),
-        x0=np.asarray(X), cov_z=cov, cov_z_model=cov_model, cov_z_sandwich=cov_sandwich, sigma=np.asarray(sigma),
+        space=space, z=np.asarray(z), params=parts[0].space.params(np.asarray(z)[parts[0].idx]),
+        x0=np.asarray(X), cov_z=cov, cov_z_model=cov_model, cov_z_sandwich=cov_sandwich,
+        sigma=np.asarray(sigma) if joint else np.asarray(sigma[0]),
         cost=float(lin["cost"]), n_iter=total, converged=converged, history=history,
-        n_segments=seg.n, n_residuals=int(np.asarray(lin["r"]).size), ts=float(ts), n_sub=int(n_sub),
+        n_segments=n_seg, n_residuals=int(sum(r.size for r in lin["r"])), ts=parts[0].ts, n_sub=parts[0].n_sub,
         reason=reason, decrement=dec,
+        groups=tuple(p.space.params(np.asarray(z)[p.idx]) for p in parts) if joint else None,
     )  # fmt: skip
 
 
@@ -480,10 +565,8 @@ def fit_multistart(space: FitSpace, seg: Segments, ts: float, cfg: FitConfig = F
     sub = seg.take(np.arange(0, seg.n, max(1, explore_every))) if explore_every > 1 else seg
     runs = [fit(space, sub, ts, cfg, z0=z) for z in starts]
     # each run ends at its own noise scale: compare the costs at one (the first start's)
-    cost_f, _, _ = _programs(_static(space), float(ts), int(runs[0].n_sub))
-    base = jax.tree_util.tree_map(lambda v: jnp.asarray(v, jnp.float64), space.base)
-    V, Y, sig = jnp.asarray(sub.v), jnp.asarray(sub.y), jnp.asarray(runs[0].sigma)
-    costs = np.array([float(cost_f(base, jnp.asarray(r.z), jnp.asarray(r.x0), V, Y, sig, cfg.huber)) for r in runs])
+    parts = _make_parts([(space, sub, ts, np.arange(space.n))], space.n, cfg._replace(n_sub=runs[0].n_sub))
+    costs = np.array([_cost(parts, r.z, r.x0, [runs[0].sigma], cfg.huber) for r in runs])
     ok = np.isfinite(costs)
     best = int(np.nanargmin(np.where(ok, costs, np.inf)))
     reached = int(np.sum(ok & (costs <= costs[best] * (1 + rel_cost) + 1e-12)))
@@ -530,19 +613,24 @@ def loewner_max(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _covariances(lin, c: float, n_unknowns: int):
     """Reported, model-based and sandwich covariances of ``z`` (module docstring)."""
-    r, jz, jx = lin["r"], lin["jz"], lin["jx"]
-    w, _, dpsi = _huber_np(r, c)
-    psi = w * r
+    parts = list(zip(lin["r"], lin["jz"], lin["jx"]))
+    hub = [_huber_np(r, c) for r, _, _ in parts]
+    psi = [w * r for (w, _, _), (r, _, _) in zip(hub, parts)]
+    n = sum(r.size for r, _, _ in parts)
+    mean_dpsi = sum(float(np.sum(d)) for _, _, d in hub) / n if len(parts) > 1 else float(np.mean(hub[0][2]))
     # model-based (Huber 1981): E[psi^2] / E[psi']^2 (J^T J)^-1, with J profiled
-    b1, _ = _profiled(_blocks(r, jz, jx, np.ones_like(r)))
-    k = float(np.sum(psi**2) / max(r.size - n_unknowns, 1)) / max(float(np.mean(dpsi)), 1e-12) ** 2
+    b1, _ = _profiled(_joined([_blocks(r, jz, jx, np.ones_like(r)) for r, jz, jx in parts]))
+    k = float(sum(np.sum(p**2) for p in psi) / max(n - n_unknowns, 1)) / max(mean_dpsi, 1e-12) ** 2
     cov_model = k * np.linalg.pinv(b1)
     # clustered sandwich: bread from psi' (the robust cost's Gauss-Newton Hessian), meat from
     # the per-segment profile scores of psi(r) (an outlier adds +-kappa to the score, not 0)
-    bb = _blocks(r, jz, jx, dpsi)
-    bb["gz"] = np.einsum("smk,sm->sk", jz, psi)
-    bb["gx"] = np.einsum("smj,sm->sj", jx, psi)
-    bread, u = _profiled(bb)
+    bbs = []
+    for (r, jz, jx), (_, _, dpsi), ps in zip(parts, hub, psi):
+        bb = _blocks(r, jz, jx, dpsi)
+        bb["gz"] = np.einsum("smk,sm->sk", jz, ps)
+        bb["gx"] = np.einsum("smj,sm->sj", jx, ps)
+        bbs.append(bb)
+    bread, u = _profiled(_joined(bbs))
     s = u.shape[0]
     bi = np.linalg.pinv(bread)
     cov_sw = bi @ ((s / max(s - 1, 1)) * u.T @ u) @ bi
@@ -558,12 +646,10 @@ def fit_states(params: PlantParams, seg: Segments, ts: float, *, n_sub: int | No
                sigma: Sequence[float] | None = None, huber: float = HUBER, x0=None) -> np.ndarray:
     """Every segment's initial state for fixed ``params`` (the parameters are not moved)."""
     space = _fixed(params)
-    n_sub = n_sub or default_n_sub(ts)
-    progs = _programs(_static(space), float(ts), int(n_sub))
-    base = jax.tree_util.tree_map(lambda v: jnp.asarray(v, jnp.float64), space.base)
+    parts = _make_parts([(space, seg, ts, np.arange(0))], 0, FitConfig(n_sub=n_sub))
     X = initial_states(seg, ts) if x0 is None else np.array(x0, dtype=np.float64)
-    sig = jnp.asarray(np.full(2, FitConfig().sigma0) if sigma is None else np.asarray(sigma, np.float64))
-    _, X, _, _, _, _ = _lm(progs, base, space, space.z0(), X, seg, sig, huber, 30, 1e-10, True, [])
+    sig = np.full(2, FitConfig().sigma0) if sigma is None else np.asarray(sigma, np.float64)
+    _, X, _, _, _, _ = _lm(parts, space, space.z0(), X, [sig], huber, 30, 1e-10, True, [])
     return X
 
 
