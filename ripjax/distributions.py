@@ -510,6 +510,21 @@ b_p = { dist = "loguniform", low = 1e-5, high = 5e-4 }
 b_a = { dist = "relative", pct = 20 }
 R_m = { dist = "relative", pct = 20 }
 """,
+    "qube2-units": """\
+# Unit-to-unit spread of the QUBE-Servo 2 (experiments/identify_units.py,
+# docs/results/identify_units.md): each field between the 95 % intervals of two units'
+# fits (an open-loop unit and a swing-up unit; a field a unit's logs do not identify:
+# its value), the input delay uniform up to one 2 ms controller sample (the longest
+# the engine simulates). Two units only: a spread measured on two samples, not a population's.
+[plant]
+J_p = { dist = "loguniform", low = 1.15e-05, high = 2.48e-05 }
+b_p = { dist = "loguniform", low = 5e-07, high = 0.0003 }
+k_t = { dist = "loguniform", low = 0.0189, high = 0.0444 }
+b_a = { dist = "loguniform", low = 1.91e-05, high = 0.00108 }
+k_s = { dist = "loguniform", low = 0.000247, high = 0.0247 }
+J_a = { dist = "loguniform", low = 6.62e-05, high = 0.000278 }
+delay = { dist = "uniform", low = 0, high = 0.002 }
+""",
 }
 
 
@@ -522,7 +537,7 @@ def dist_preset_text(name: str) -> str:
 
 
 def dist_preset(name: str, *, _depth: int = 0) -> DistSpec:
-    """A named :class:`DistSpec`: ``thesis`` or ``qube2-tolerances``."""
+    """A named :class:`DistSpec`: ``thesis``, ``qube2-tolerances`` or ``qube2-units``."""
     return parse_dist(tomllib.loads(dist_preset_text(name)), source=f"distribution preset {name!r}", _depth=_depth)
 
 

@@ -265,7 +265,7 @@ def test_vector_env_is_sync_vector_env_of_the_single_env(task, all_kinds):
         (o1, i1), (o2, i2) = venv.reset(seed=seed), sync.reset(seed=seed)
         np.testing.assert_allclose(o1, o2, rtol=0, atol=1e-6)
         _assert_infos_equal(i1, i2, f"reset({seed})")
-        for k in range(60):
+        for k in range(40):  # > max_steps: every env truncates (and auto-resets) at least once per seed
             a = rng.uniform(-6, 6, (n, 1))
             got, want = venv.step(a), sync.step(a)
             for g, w, name in zip(got[:4], want[:4], ("obs", "reward", "terminated", "truncated")):

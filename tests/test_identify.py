@@ -488,3 +488,87 @@ def test_multistart_committed_result_converged():
     assert not r["quick"] and len(r["train"]) == 80 and r["final"]["converged"]
     assert 1 <= st["reached_best"] <= st["n"] == len(st["costs"]) and st["distinct_optima"] >= 1
     assert min(st["costs"]) == st["costs"][st["best"]]
+
+
+def test_a_joint_fit_recovers_the_shared_fields_and_each_groups_own_delay(qube2):
+    """Two 'set-ups' of one plant: logs at 2 ms with a 1.2 ms input delay and at 4 ms with
+    3 ms. One joint fit (shared J_p, b_p, k_t; a delay per group) recovers the truth of both
+    within its 95 % intervals, and each group's plant carries its own delay; a fit of one
+    group alone cannot tell the two delays apart (it has one)."""
+    from ripjax.identify import identify_joint
+
+    truth = qube2._replace(b_p=2e-5, J_p=2.0e-5, k_t=0.034)
+    a = [synthetic_log(truth._replace(delay=1.2e-3), 20 + i, duration=1.0, ts=2e-3)[0] for i in range(2)]
+    b = [synthetic_log(truth._replace(delay=3e-3), 30 + i, duration=2.0, ts=4e-3)[0] for i in range(2)]
+    r = identify_joint([a, b], qube2, labels=["fast", "slow"], fields=("J_p", "b_p", "k_t", "delay"))
+    assert r.fit.converged, r.fit.reason
+    assert r.fit.space.fields == ("J_p", "b_p", "k_t", "delay@fast", "delay@slow")
+    assert r.fit.sigma.shape == (2, 2)
+    ci = r.fit.intervals()
+    for f in ("J_p", "b_p", "k_t"):
+        assert ci[f][0] <= getattr(truth, f) <= ci[f][1], (f, ci[f], getattr(truth, f))
+        assert getattr(r.params[0], f) == getattr(r.params[1], f) == getattr(r.shared, f)
+    assert ci["delay@fast"][0] <= 1.2e-3 <= ci["delay@fast"][1], ci["delay@fast"]
+    assert ci["delay@slow"][0] <= 3e-3 <= ci["delay@slow"][1], ci["delay@slow"]
+    assert r.params[0].delay == pytest.approx(r.fit.values()["delay@fast"], rel=1e-12)
+    assert r.params[1].delay == pytest.approx(r.fit.values()["delay@slow"], rel=1e-12)
+    for lab in r.labels:  # scored per group: the fit predicts each better than the start
+        assert r.errors_fit[lab]["100 ms"]["alpha"]["median"] < r.errors_start[lab]["100 ms"]["alpha"]["median"]
+
+
+def test_a_joint_fit_of_one_group_is_the_fit(qube2):
+    """fit_joint with one group whose fields are all shared is fit(), to round-off."""
+    from ripjax.identify.lm import fit_joint
+
+    logs = [synthetic_log(qube2._replace(b_p=2e-5), 7, duration=0.8)[0]]
+    space = fit_space(qube2, ("b_p", "k_t"))
+    seg = make_segments(logs, 50)
+    cfg = FitConfig(max_iter=10, rounds=1)
+    one, joint = fit(space, seg, 2e-3, cfg), fit_joint(space, [(space, seg, 2e-3, np.arange(2))], cfg)
+    np.testing.assert_array_equal(one.z, joint.z)
+    np.testing.assert_array_equal(one.cov_z, joint.cov_z)
+
+
+def test_identify_joint_refusals_name_the_option(qube2):
+    from ripjax.identify import identify_joint
+
+    logs = [synthetic_log(qube2, 1, duration=0.5)[0]]
+    for kw, words in [(dict(labels=["a", "b"]), "one label per group"), (dict(labels=["a@b"]), "free of '@'"),
+                      (dict(labels=["a"], own=("c_a",)), "own field 'c_a'")]:
+        with pytest.raises(IdentifyError, match=words):
+            identify_joint([logs], qube2, fields=("b_p", "k_t"), **kw)
+
+
+# ------------------------------------------------------------------ unit-to-unit (issue 28, item 4)
+@needs_data
+def test_units_quick_mode_runs():
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import identify_units
+
+    r = identify_units.run(REAL, quick=True)
+    assert set(r["units"]) == set(identify_units.UNITS)
+    assert r["scores"]["qube2-courseware"]["openloop"] == 1.0 and r["scores"]["qube2 (the preset)"]["swingup"] == 1.0
+    assert all(np.isfinite([s["openloop"], s["swingup"]]).all() for s in r["scores"].values())
+    assert {f for f in r["joint"]["values"] if "@" in f} == {f"{f}@{u}" for u in identify_units.UNITS
+                                                             for f in identify_units.OWN}  # fmt: skip
+    assert "| field |" in identify_units.markdown(r)
+
+
+def test_units_committed_fits_converged_and_the_dist_preset_is_theirs():
+    """docs/results/identify_units.json: both units' fits and the joint fit converged (a
+    non-converged fit fails here), the ``qube2-units`` preset is the TOML the script derives
+    from the committed intervals, and each range spans both units' values."""
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import identify_units
+    from ripjax.distributions import dist_preset, dist_preset_text
+
+    r = json.loads((ROOT / "docs/results/identify_units.json").read_text())
+    assert not r["quick"] and len(r["train_openloop"]) == 80 and len(r["swingup"]) == 3
+    for fit in (*r["units"].values(), r["joint"]):
+        assert fit["converged"], fit["stopped"]
+    assert dist_preset_text("qube2-units") == r["dist_toml"] == identify_units.dist_toml(r["units"])
+    d = dist_preset("qube2-units").resolve(ripjax.preset("qube2")).dists
+    for f in identify_units.DIST_FIELDS:
+        lo, hi = d[f"plant.{f}"].low, d[f"plant.{f}"].high
+        for u in identify_units.UNITS:
+            assert lo <= r["units"][u]["values"][f] * (1 + 1e-2) and r["units"][u]["values"][f] <= hi * (1 + 1e-2), (f, u)

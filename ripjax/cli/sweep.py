@@ -26,7 +26,7 @@ from ._common import (CliError, add_plant_args, check_interrupt, raise_if_interr
 
 # ``ripjax.distributions.DIST_PRESETS``, spelled out so that building the parser (``ripjax
 # --help``) imports no JAX; tests/test_cli_imports.py checks that the two agree.
-DIST_PRESET_NAMES = ("thesis", "qube2-tolerances")
+DIST_PRESET_NAMES = ("thesis", "qube2-tolerances", "qube2-units")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:

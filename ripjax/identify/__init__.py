@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from .lm import FitConfig, FitResult, fit, fit_multistart
+from .lm import FitConfig, FitResult, fit, fit_joint, fit_multistart
 from .segments import make_segments, sample_time
 from .space import DEFAULT_FIT, FitSpace, IdentifyError, fit_space
 from .validate import HORIZONS, prediction_errors, summarize_errors
@@ -38,6 +38,8 @@ __all__ = [
     "check_identifiable",
     "fit_space",
     "identify",
+    "identify_joint",
+    "JointIdentification",
     "split_logs",
 ]
 
@@ -161,3 +163,92 @@ def identify(
     )  # fmt: skip
 
 
+
+
+class JointIdentification(NamedTuple):
+    """One fit over several groups of logs (:func:`identify_joint`)."""
+
+    fit: FitResult  # fields named ``f`` (shared) or ``f@label`` (one group's own)
+    start: PlantParams
+    labels: tuple[str, ...]
+    params: tuple[PlantParams, ...]  # each group's fitted plant
+    shared: PlantParams  # the shared fields fitted, each group's own ones at their start values
+    errors_start: dict  # {label: k-step errors on the group's held-out logs, starting parameters}
+    errors_fit: dict  # {label: the same, the group's fitted parameters}
+    seconds: float
+
+
+def identify_joint(
+    groups: Sequence[Sequence],
+    start: PlantParams,
+    *,
+    labels: Sequence[str],
+    fields: Sequence[str] | str | None = None,
+    own: Sequence[str] = ("delay",),
+    heldout: Sequence[Sequence] | None = None,
+    cfg: FitConfig = FitConfig(),
+    horizons: Sequence[float] = HORIZONS,
+) -> JointIdentification:
+    """Fit ``fields`` of ``start`` to several groups of logs at once (several units of a rig,
+    or one rig in several set-ups): every field in ``fields`` is shared by all groups except
+    those in ``own``, which each group gets for itself (by default the input delay: it
+    belongs to a set-up's loop, not to the plant). Each group has its own sample time and
+    noise scale. ``heldout``: per group, logs to score it on (default: its training logs,
+    then the errors are fit errors).
+
+    The shared plant is a model of the *rig type*: what predicts a unit that was not
+    measured is judged by scoring it on each group (``docs/identification.md``).
+    """
+    if len(groups) != len(labels) or not groups:
+        raise IdentifyError(f"identify_joint: give one label per group ({len(groups)} groups, {len(labels)} labels)")
+    if len(set(labels)) != len(labels) or any("@" in lab or not lab for lab in labels):
+        raise IdentifyError(f"identify_joint: labels must be distinct, non-empty and free of '@', got {list(labels)}")
+    if heldout is not None and len(heldout) != len(groups):
+        raise IdentifyError(f"identify_joint: heldout needs one list per group ({len(groups)}), got {len(heldout)}")
+    names = list(fit_space(start, fields).fields)
+    for f in own:
+        if f not in names:
+            raise IdentifyError(f"identify_joint: own field {f!r} is not among the fitted fields ({','.join(names)})")
+    shared = [f for f in names if f not in own]
+    parts, joint = [], dict(fields=[], scale=[], unit=[], lower=[], upper=[], z0=[])
+
+    def add(name, sp, i):
+        joint["fields"].append(name)
+        for key in ("scale", "unit", "lower", "upper"):
+            joint[key].append(getattr(sp, key)[i])
+        joint["z0"].append(sp.z0()[i])
+        return len(joint["fields"]) - 1
+
+    tss = []
+    for g, (logs, lab) in enumerate(zip(groups, labels)):
+        if not logs:
+            raise IdentifyError(f"identify_joint: group {lab!r} has no logs")
+        ts = sample_time(list(logs) + list(heldout[g] if heldout else []))
+        sp = fit_space(start, names, sample_time=ts)
+        check_identifiable(logs, sp.fields, heldout[g] if heldout else None)
+        idx = []
+        for i, f in enumerate(sp.fields):
+            if f in own:
+                idx.append(add(f"{f}@{lab}", sp, i))
+            elif g == 0:
+                idx.append(add(f, sp, i))
+            else:
+                idx.append(joint["fields"].index(f))
+        parts.append((sp, make_segments(logs, int(round(cfg.horizon / ts))), ts, np.array(idx)))
+        tss.append(ts)
+    z0 = np.array(joint.pop("z0"))
+    space = FitSpace(**{k: tuple(v) for k, v in joint.items()}, base=start)
+    t0 = time.perf_counter()
+    res = fit_joint(space, parts, cfg, z0=z0)
+    seconds = time.perf_counter() - t0
+    _check_intervals(res)
+    e_s, e_f = {}, {}
+    for g, lab in enumerate(labels):
+        ev = list(heldout[g]) if heldout else list(groups[g])
+        e_s[lab] = summarize_errors(prediction_errors(start, ev, tss[g], horizons=horizons))
+        e_f[lab] = summarize_errors(prediction_errors(res.groups[g], ev, tss[g], horizons=horizons))
+    vals = res.values()
+    return JointIdentification(
+        fit=res, start=start, labels=tuple(labels), params=res.groups,
+        shared=start._replace(**{f: vals[f] for f in shared}), errors_start=e_s, errors_fit=e_f, seconds=seconds,
+    )  # fmt: skip
