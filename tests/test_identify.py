@@ -572,3 +572,25 @@ def test_units_committed_fits_converged_and_the_dist_preset_is_theirs():
         lo, hi = d[f"plant.{f}"].low, d[f"plant.{f}"].high
         for u in identify_units.UNITS:
             assert lo <= r["units"][u]["values"][f] * (1 + 1e-2) and r["units"][u]["values"][f] <= hi * (1 + 1e-2), (f, u)
+
+
+def test_a_group_weighted_2_counts_as_its_logs_given_twice(qube2):
+    """fit_joint's weights: weight 2 on a group is the same fit as that group's segments
+    entered twice (the same cost for every z and states), to the solver's tolerance."""
+    from ripjax.identify.lm import fit_joint
+
+    truth = qube2._replace(b_p=2e-5, k_t=0.035)
+    a = make_segments([synthetic_log(truth, 11, duration=0.6)[0]], 50)
+    b = make_segments([synthetic_log(truth._replace(k_t=0.040), 12, duration=0.6)[0]], 50)  # a different unit
+    space = fit_space(qube2, ("b_p", "k_t"))
+    cfg = FitConfig(max_iter=30, rounds=2)
+    grp = lambda seg: (space, seg, 2e-3, np.arange(2))  # noqa: E731
+    weighted = fit_joint(space, [grp(a), grp(b)], cfg, weights=[1.0, 2.0])
+    twice = fit_joint(space, [grp(a), grp(b), grp(b)], cfg)
+    plain = fit_joint(space, [grp(a), grp(b)], cfg)
+    assert weighted.converged and twice.converged
+    np.testing.assert_allclose(weighted.z, twice.z, rtol=0, atol=1e-6)
+    # and the weight matters: k_t moves towards group b's 0.040
+    assert weighted.values()["k_t"] > plain.values()["k_t"] + 1e-4
+    with pytest.raises(ValueError, match="one positive, finite weight per group"):
+        fit_joint(space, [grp(a), grp(b)], cfg, weights=[1.0, 0.0])

@@ -185,6 +185,7 @@ def identify_joint(
     labels: Sequence[str],
     fields: Sequence[str] | str | None = None,
     own: Sequence[str] = ("delay",),
+    weights: Sequence[float] | None = None,
     heldout: Sequence[Sequence] | None = None,
     cfg: FitConfig = FitConfig(),
     horizons: Sequence[float] = HORIZONS,
@@ -193,8 +194,9 @@ def identify_joint(
     or one rig in several set-ups): every field in ``fields`` is shared by all groups except
     those in ``own``, which each group gets for itself (by default the input delay: it
     belongs to a set-up's loop, not to the plant). Each group has its own sample time and
-    noise scale. ``heldout``: per group, logs to score it on (default: its training logs,
-    then the errors are fit errors).
+    noise scale; ``weights``: each group's weight in the cost (default 1: every residual
+    counts the same, so the group with the most data dominates). ``heldout``: per group,
+    logs to score it on (default: its training logs, then the errors are fit errors).
 
     The shared plant is a model of the *rig type*: what predicts a unit that was not
     measured is judged by scoring it on each group (``docs/identification.md``).
@@ -239,7 +241,7 @@ def identify_joint(
     z0 = np.array(joint.pop("z0"))
     space = FitSpace(**{k: tuple(v) for k, v in joint.items()}, base=start)
     t0 = time.perf_counter()
-    res = fit_joint(space, parts, cfg, z0=z0)
+    res = fit_joint(space, parts, cfg, z0=z0, weights=weights)
     seconds = time.perf_counter() - t0
     _check_intervals(res)
     e_s, e_f = {}, {}

@@ -298,26 +298,36 @@ class _Part(NamedTuple):
     rows: slice
     progs: tuple
     base: PlantParams
+    weight: float = 1.0
 
 
-def _make_parts(groups, k: int, cfg: FitConfig) -> list:
-    """``groups``: ``[(space, seg, ts, idx)]`` -> :class:`_Part` s (segments stacked in order)."""
+def _make_parts(groups, k: int, cfg: FitConfig, weights=None) -> list:
+    """``groups``: ``[(space, seg, ts, idx)]`` -> :class:`_Part` s (segments stacked in order);
+    ``weights``: each group's weight in the cost (default 1)."""
     parts, row = [], 0
-    for space, seg, ts, idx in groups:
+    weights = [1.0] * len(groups) if weights is None else [float(w) for w in weights]
+    if len(weights) != len(groups) or not all(math.isfinite(w) and w > 0 for w in weights):
+        raise ValueError(f"weights: one positive, finite weight per group ({len(groups)}), got {weights}")
+    for (space, seg, ts, idx), weight in zip(groups, weights):
         n_sub = cfg.n_sub or default_n_sub(ts)
         base = jax.tree_util.tree_map(lambda v: jnp.asarray(v, jnp.float64), space.base)
         idx = np.asarray(idx, dtype=int).reshape(-1)
         if idx.size and (idx.min() < 0 or idx.max() >= k):
             raise ValueError(f"a part's field index {idx.tolist()} is outside the fit's {k} fields")
         parts.append(_Part(space, seg, float(ts), int(n_sub), idx, slice(row, row + seg.n),
-                           _programs(_static(space), float(ts), int(n_sub)), base))
+                           _programs(_static(space), float(ts), int(n_sub)), base, weight))
         row += seg.n
     return parts
 
 
 def _cost(parts, z, X, sigmas, c) -> float:
     """The robust cost summed over the parts."""
-    return sum(p.progs[0](p.base, z[p.idx], X[p.rows], p.seg.v, p.seg.y, sigmas[i], c) for i, p in enumerate(parts))
+    return sum(_weighted(p.weight, p.progs[0](p.base, z[p.idx], X[p.rows], p.seg.v, p.seg.y, sigmas[i], c))
+               for i, p in enumerate(parts))  # fmt: skip
+
+
+def _weighted(weight: float, value):
+    return value if weight == 1.0 else weight * value
 
 
 def _joined(blocks: list) -> dict:
@@ -347,9 +357,9 @@ def _linearize(parts, z, X, sigmas, c):
                                                          sigmas[i]))  # fmt: skip
         jz = _scatter(jz, p.idx, k)
         w, rho, _ = _huber_np(r, c)
-        blocks.append(_blocks(r, jz, jx, w))
+        blocks.append(_blocks(r, jz, jx, _weighted(p.weight, w)))
         rs.append(r), jzs.append(jz), jxs.append(jx)
-        cost += float(rho.sum())
+        cost += _weighted(p.weight, float(rho.sum()))
     out = _joined(blocks)
     out["r"], out["jz"], out["jx"], out["cost"] = rs, jzs, jxs, cost
     return out
@@ -472,7 +482,8 @@ def fit(space: FitSpace, seg: Segments, ts: float, cfg: FitConfig = FitConfig(),
     return _fit(space, [(space, seg, ts, np.arange(space.n))], cfg, x0=x0, z0=z0)
 
 
-def fit_joint(space: FitSpace, groups: Sequence, cfg: FitConfig = FitConfig(), *, x0=None, z0=None) -> FitResult:
+def fit_joint(space: FitSpace, groups: Sequence, cfg: FitConfig = FitConfig(), *, x0=None, z0=None,
+              weights: Sequence[float] | None = None) -> FitResult:
     """One fit over groups of segments with their own sample times and fields.
 
     ``groups``: ``[(part_space, seg, ts, idx)]``: each group's segments ``seg`` at sample
@@ -481,15 +492,17 @@ def fit_joint(space: FitSpace, groups: Sequence, cfg: FitConfig = FitConfig(), *
     share an entry of ``z``; a field one group has on its own (its input delay, say) is an
     entry of its own. Each group gets its own noise scale (``sigma`` of the result:
     ``(groups, 2)``). ``space`` holds the joint fields' scales and bounds; its ``base`` is
-    not used to predict (each group's is).
+    not used to predict (each group's is). ``weights``: each group's weight in the cost
+    (default 1 each: every residual counts the same); the intervals of a weighted fit are
+    its sandwich's (the model-based ones assume weight 1).
     """
     if not groups:
         raise ValueError("fit_joint: give at least one group")
-    return _fit(space, list(groups), cfg, x0=x0, z0=z0)
+    return _fit(space, list(groups), cfg, x0=x0, z0=z0, weights=weights)
 
 
-def _fit(space: FitSpace, groups: list, cfg: FitConfig, *, x0=None, z0=None) -> FitResult:
-    parts = _make_parts(groups, space.n, cfg)
+def _fit(space: FitSpace, groups: list, cfg: FitConfig, *, x0=None, z0=None, weights=None) -> FitResult:
+    parts = _make_parts(groups, space.n, cfg, weights)
     z = space.z0() if z0 is None else np.array(z0, dtype=np.float64)
     X = (np.concatenate([initial_states(p.seg, p.ts) for p in parts]) if x0 is None
          else np.array(x0, dtype=np.float64))  # fmt: skip
@@ -521,7 +534,8 @@ def _fit(space: FitSpace, groups: list, cfg: FitConfig, *, x0=None, z0=None) -> 
     # final linearization at the solution with the final sigma
     lin = _linearize(parts, z, X, sigma, c)
     n_seg = sum(p.seg.n for p in parts)
-    cov, cov_model, cov_sandwich = _covariances(lin, c, n_unknowns=space.n + 4 * n_seg)
+    cov, cov_model, cov_sandwich = _covariances(lin, c, n_unknowns=space.n + 4 * n_seg,
+                                                weights=[p.weight for p in parts])  # fmt: skip
     lo, hi = space.z_bounds()
     dec = newton_decrement(lin, np.asarray(z), lo, hi)
     joint = len(parts) > 1 or parts[0].space is not space
@@ -611,9 +625,11 @@ def loewner_max(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return (t * np.maximum(lm, 1.0)) @ t.T
 
 
-def _covariances(lin, c: float, n_unknowns: int):
-    """Reported, model-based and sandwich covariances of ``z`` (module docstring)."""
+def _covariances(lin, c: float, n_unknowns: int, weights=None):
+    """Reported, model-based and sandwich covariances of ``z`` (module docstring); with
+    ``weights`` (one per part) the sandwich's bread and scores are weighted."""
     parts = list(zip(lin["r"], lin["jz"], lin["jx"]))
+    weights = [1.0] * len(parts) if weights is None else weights
     hub = [_huber_np(r, c) for r, _, _ in parts]
     psi = [w * r for (w, _, _), (r, _, _) in zip(hub, parts)]
     n = sum(r.size for r, _, _ in parts)
@@ -625,10 +641,10 @@ def _covariances(lin, c: float, n_unknowns: int):
     # clustered sandwich: bread from psi' (the robust cost's Gauss-Newton Hessian), meat from
     # the per-segment profile scores of psi(r) (an outlier adds +-kappa to the score, not 0)
     bbs = []
-    for (r, jz, jx), (_, _, dpsi), ps in zip(parts, hub, psi):
-        bb = _blocks(r, jz, jx, dpsi)
-        bb["gz"] = np.einsum("smk,sm->sk", jz, ps)
-        bb["gx"] = np.einsum("smj,sm->sj", jx, ps)
+    for (r, jz, jx), (_, _, dpsi), ps, wt in zip(parts, hub, psi, weights):
+        bb = _blocks(r, jz, jx, _weighted(wt, dpsi))
+        bb["gz"] = np.einsum("smk,sm->sk", jz, _weighted(wt, ps))
+        bb["gx"] = np.einsum("smj,sm->sj", jx, _weighted(wt, ps))
         bbs.append(bb)
     bread, u = _profiled(_joined(bbs))
     s = u.shape[0]
