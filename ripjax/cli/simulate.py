@@ -37,7 +37,7 @@ def add_parser(subparsers):
                         "the controller, preset, x0, duration and dt that are not given here")  # fmt: skip
     p.add_argument("--print-config", default=None, metavar="NAME", help="print the default settings of NAME as TOML")
     p.add_argument("--seed", type=int_at_least("--seed", 0), default=0, help="seed of the sensor noise (>= 0)")
-    p.add_argument("--input", default=None, metavar="SPEC", help="zero | const:V | step:V@T0 | sine:A@F | chirp:A@F0-F1")
+    p.add_argument("--input", default=None, metavar="SPEC", help="zero | const:V | step:V@T0 | sine:A@F | chirp:A@F0-F1 | file:PATH.npz (a t, V table)")
     p.add_argument("--x0", default=None, metavar="TH,THD,AL,ALD",
                    help="initial state [rad, rad/s] (alpha = 0 hanging down). Default: a stabilizer starts 15.66 deg "
                         "off upright; a swing-up 0.05 rad off hanging (as tune does: from exact rest a PD swing-up "
