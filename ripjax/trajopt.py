@@ -114,7 +114,7 @@ class MinTimeConfig:
     n: int = 60
     substeps: int = 4
     theta_max: float | None = None
-    max_iter: int = 500
+    max_iter: int = 1000
     tol_constraint: float = 1e-9
     tol_kkt: float = 1e-7
     guess_dt: float = 1e-3
@@ -166,10 +166,10 @@ class MinTimeResult(NamedTuple):
 
 
 _SCALE = np.array([1.0, VSCALE, 1.0, VSCALE])
-_DEBUG = False
 UNBOUNDED = 1e20  # the box of an unbounded coordinate
 RHO0, RHO_MAX = 10.0, 1e6  # the penalty: first and largest
 MU0, MU_MIN = 1e-2, 1e-10  # the barrier parameter: first and last
+TAU_MAX = float(np.log(4.0))  # |log(T / T0)| at most
 GUESS_FACTOR = 1.5  # T0 = this times the energy pump's time
 FD_STEP = 1e-5  # relative step of the central differences of the interval Jacobians (the Hessian)
 
@@ -197,9 +197,10 @@ def _layout(n: int):
 
 
 def _bounds(p: PlantParams, cfg: MinTimeConfig, n_z: int, xcol):
-    """Box ``lo <= z <= hi``: ``|u_k| <= 1`` (``V_k = V_max u_k``), ``|theta_k| <= theta_max``."""
-    lo = jnp.full(n_z, -UNBOUNDED).at[1:1 + cfg.n].set(-1.0)
-    hi = jnp.full(n_z, UNBOUNDED).at[1:1 + cfg.n].set(1.0)
+    """Box ``lo <= z <= hi``: ``|u_k| <= 1`` (``V_k = V_max u_k``), ``|tau| <= TAU_MAX`` (``T`` within a
+    factor 4 of ``T0``: a safeguard against ``T -> 0`` far from feasibility), ``|theta_k| <= theta_max``."""
+    lo = jnp.full(n_z, -UNBOUNDED).at[1:1 + cfg.n].set(-1.0).at[0].set(-TAU_MAX)
+    hi = jnp.full(n_z, UNBOUNDED).at[1:1 + cfg.n].set(1.0).at[0].set(TAU_MAX)
     if cfg.theta_max is not None:
         lo = lo.at[xcol[:, 0]].set(-cfg.theta_max)
         hi = hi.at[xcol[:, 0]].set(cfg.theta_max)
@@ -388,10 +389,6 @@ def _solve(p: PlantParams, cfg: MinTimeConfig) -> MinTimeResult:
         upd = s._replace(lam=nu, mu=mu_o, rho=rho_o, omega=jnp.maximum(10.0 * mu_o, 0.1 * cfg.tol_kkt),
                          inner=jnp.zeros_like(s.inner), c_outer=jnp.where(solved, viol, s.c_outer))  # fmt: skip
         new = jax.tree_util.tree_map(lambda a, b: jnp.where(outer, a, b), upd, stepped)
-        if _DEBUG:
-            jax.debug.print("{it} outer={o} viol={v:.3e} kkt={g:.3e} mu={m:.1e} rho={r:.1e} delta={d:.1e} ratio={q:.2f} "
-                            "T={T:.5f}", it=s.it, o=outer, v=viol, g=kkt, m=s.mu, r=s.rho, d=s.delta, q=ratio,
-                            T=T0 * jnp.exp(s.z[0]))  # fmt: skip
         return new._replace(it=s.it + 1, done=converged(viol, kkt, s.mu))
 
     s0 = S(z=z0, lam=jnp.zeros(4 * n + 3), mu=jnp.asarray(MU0), rho=jnp.asarray(RHO0), delta=jnp.asarray(1e-2),

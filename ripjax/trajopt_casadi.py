@@ -90,7 +90,7 @@ def _vector_field(ca, p: PlantParams):
 
 
 def min_time_casadi(p: PlantParams, n: int = 60, sub: int = 4, theta_max: float | None = None,
-                    alpha_target: float = np.pi, T_guess: float = 0.5, tol: float = 1e-10,
+                    alpha_target: float = np.pi, T_guess: float = 0.5, tol: float = 1e-8,
                     max_iter: int = 3000) -> dict:  # fmt: skip
     """Solve the minimum-time swing-up with CasADi + IPOPT (module docstring).
 

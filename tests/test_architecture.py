@@ -30,7 +30,7 @@ LAYERS = [
     ("ripjax.dynamics", "ripjax.reference", "ripjax.distributions"),
     ("ripjax.integrate", "ripjax.linear", "ripjax.riccati", "ripjax.viz"),
     ("ripjax.controllers",),
-    ("ripjax.engine",),
+    ("ripjax.engine", "ripjax.trajopt", "ripjax.trajopt_casadi"),
     ("ripjax.batch", "ripjax.closed_loop"),
     ("ripjax.parallel", "ripjax"),
     ("ripjax.sweep", "tuning", "ripjax.identify", "ripjax.export"),

@@ -22,6 +22,7 @@ MAX_N = 300  # voltage intervals at most (dense matrices of 5 n + 1 rows)
 MAX_SUBSTEPS = 32
 # |T_jax - T_casadi| <= CROSSCHECK_RTOL * T: docs/trajopt.md ("The cross-check")
 CROSSCHECK_RTOL = 1e-3
+CASADI_GUESSES = (1.5, 2.0, 1.25)  # IPOPT's T guesses, times the energy pump's time, tried in turn
 
 
 def add_parser(subparsers):
@@ -115,13 +116,17 @@ def solve(p, *, n: int, substeps: int, theta_max: float | None, crosscheck: bool
     if crosscheck:
         from ..trajopt_casadi import min_time_casadi
 
-        c = min_time_casadi(p, n=n, sub=substeps, theta_max=theta_max, alpha_target=float(r.alpha_target),
-                            T_guess=float(r.T_guess))  # fmt: skip
+        for factor in CASADI_GUESSES:  # IPOPT's own guess (trajopt_casadi), at these times the pump's time
+            c = min_time_casadi(p, n=n, sub=substeps, theta_max=theta_max, alpha_target=float(r.alpha_target),
+                                T_guess=factor * float(r.T_guess) / 1.5)  # fmt: skip
+            if c["converged"]:
+                break
+        c["T_guess"] = factor * float(r.T_guess) / 1.5
         diff = T - c["T"]
         result["crosscheck"] = {"solver": "casadi-ipopt", "method": f"Hermite-Simpson collocation, {substeps} segments "
                                 "per interval", "T": c["T"], "difference": diff, "tolerance": CROSSCHECK_RTOL * T,
                                 "agree": bool(abs(diff) <= CROSSCHECK_RTOL * T and c["converged"]),
-                                "converged": c["converged"], "status": c["status"], "iterations": c["iterations"],
+                                "converged": c["converged"], "status": c["status"], "iterations": c["iterations"], "T_guess": c["T_guess"],
                                 "switch_times": switch_times(c["t"], c["V"], float(p.V_max))["switch_times"]}  # fmt: skip
     arrays = {"t": np.asarray(r.t), "x": np.asarray(r.x), "V": np.asarray(r.V)}
     return {"result": result, "arrays": arrays, "raw": r}
