@@ -23,51 +23,55 @@ Discretization
     and each interval is integrated by ``substeps`` steps of the project's RK4
     (:func:`ripjax.integrate.plant_step`, the one plant step of the rollout):
     :math:`X_{k+1} = \Phi(X_k, V_k, h)`. Unknowns
-    :math:`z = (\tau, w_0 \dots w_{n-1}, X_1 \dots X_n)` with
+    :math:`z = (\tau, u_0 \dots u_{n-1}, X_1 \dots X_n)` with
 
-    .. math:: T = T_0 e^{\tau}, \qquad V_k = V_{max} \sin w_k,
+    .. math:: T = T_0 e^{\tau}, \qquad V_k = V_{max} u_k, \quad |u_k| \le 1
 
-    so ``T > 0`` and ``|V_k| <= V_max`` hold exactly for every iterate (velocities are
-    scaled by :data:`VSCALE` inside ``z`` and the constraints). Equality constraints
-    :math:`c(z) = 0`: the ``4 n`` continuity defects :math:`\Phi(X_k, V_k) - X_{k+1}` and
-    the 3 terminal conditions; inequalities :math:`g(z) \le 0`: ``+-theta_k <= theta_max``.
+    (velocities scaled by :data:`VSCALE` inside ``z`` and the constraints;
+    :math:`|\tau| \le \log 4` keeps ``T`` within a factor 4 of the guess). Equality
+    constraints :math:`c(z) = 0`: the ``4 n`` continuity defects
+    :math:`\Phi(X_k, V_k) - X_{k+1}` and the 3 terminal conditions; the box: the voltages,
+    ``tau`` and, with ``theta_max``, ``|theta_k| <= theta_max`` at the nodes.
 
-Solver (augmented Lagrangian, Newton inner steps)
+Solver (augmented Lagrangian with a log barrier, damped Newton steps)
     .. math::
 
         L_A(z) = e^{\tau} + \lambda^T c + \tfrac{\rho}{2}\lVert c\rVert^2
-               + \tfrac{1}{2\rho}\textstyle\sum_i \big(\max(0, \mu_i + \rho g_i)^2 - \mu_i^2\big).
+               - \mu \textstyle\sum_i \big[\log(hi_i - z_i) + \log(z_i - lo_i)\big].
 
     Each iteration takes one Levenberg-Marquardt-damped Newton step on :math:`L_A`: the
-    Hessian is exact, :math:`\nabla^2 e^{\tau} + \sum_k \nu_k^T \nabla^2 \Phi_k + \rho J^T J
-    (+ \rho G_A^T G_A)` with :math:`\nu = \lambda + \rho c`, assembled from the per-interval
-    Jacobians and Hessians (``jax.jacfwd`` / ``jax.hessian`` of the 6 inputs
-    :math:`(X_k, w_k, \tau)` of one interval, ``vmap``-ed over the intervals) and solved by a
-    dense Cholesky factorization of :math:`H + \delta I`; a step is accepted when :math:`L_A`
-    falls by at least 1e-4 of the predicted amount, and :math:`\delta` grows after a
-    rejected step or a failed factorization (an indefinite :math:`H`) and shrinks after a
-    good one. When :math:`\lVert\nabla L_A\rVert_\infty` falls below the inner tolerance
-    (or after :data:`INNER_MAX` steps), the multipliers are updated,
-    :math:`\lambda \leftarrow \lambda + \rho c`, :math:`\mu \leftarrow \max(0, \mu + \rho g)`,
-    and :math:`\rho` grows tenfold when :math:`\lVert c\rVert` fell by less than 4x.
+    Hessian is :math:`\sum_k \nu_k^T \nabla^2 \Phi_k + \rho J^T J + \nabla^2(e^\tau + B_\mu)`
+    with :math:`\nu = \lambda + \rho c`; the interval Jacobians come from ``jax.jacfwd`` of
+    one interval's 6 inputs :math:`(X_k, V_k, \tau)` (``vmap``-ed over the intervals) and
+    the interval Hessians from central differences of those exact Jacobians (step
+    :data:`FD_STEP`; ``jax.hessian`` of the RK4 substeps took minutes to compile on 2 CPU
+    cores). :math:`H + \delta I` is factored by Cholesky; the step is cut to stay 0.5 % of
+    the slack inside the box and accepted when :math:`L_A` falls by at least 1e-4 of the
+    predicted amount; :math:`\delta` grows after a rejected step or a failed factorization
+    (an indefinite :math:`H`) and shrinks after a good one. When the subproblem is solved
+    (:math:`\lVert\nabla L_A\rVert_\infty \le 10\mu`) the multipliers are updated
+    (:math:`\lambda \leftarrow \lambda + \rho c`), :math:`\mu` falls
+    (:math:`\min(\mu/10, \mu^{1.5})`, down to ``MU_MIN``) and :math:`\rho` grows tenfold
+    (up to ``RHO_MAX``) where :math:`\lVert c\rVert` fell by less than 4x; after
+    :data:`INNER_MAX` steps without, only the multipliers are updated.
 
 Convergence (reported, never assumed)
-    :math:`\nabla L_A` is the gradient of the Lagrangian at the first-order multiplier
-    estimates :math:`(\lambda + \rho c, \max(0, \mu + \rho g))`, so the run has converged
-    when ``violation`` :math:`= \max(\lVert c\rVert_\infty, \max g)` (scaled units: rad and
-    ``VSCALE`` rad/s) is below ``tol_constraint`` and ``stationarity`` :math:`=
-    \lVert\nabla L_A\rVert_\infty` below ``tol_kkt``. Saturated voltages have ``cos w = 0``,
-    so the stationarity in ``w`` says nothing about them; ``bound_kkt`` checks their
-    multiplier's sign in the original variables: with :math:`\partial L/\partial V_k`, a
-    voltage at ``+V_max`` needs :math:`\partial L/\partial V_k \le 0` (raising it further
-    would shorten the time), :func:`bound_kkt` returns the worst violation.
+    :math:`\nabla L_A` is the gradient of the Lagrangian at the multiplier estimates
+    (:math:`\nu` and the bound multipliers :math:`\mu/(hi_i - z_i)`, :math:`\mu/(z_i - lo_i)`,
+    whose complementarity is :math:`\mu`), so the run has converged when ``violation``
+    :math:`= \lVert c\rVert_\infty` (scaled units: rad and ``VSCALE`` rad/s) is below
+    ``tol_constraint``, ``stationarity`` :math:`= \lVert\nabla L_A\rVert_\infty` below
+    ``tol_kkt`` and :math:`\mu` is at ``MU_MIN``. ``bound_kkt`` (:func:`bound_kkt`) checks
+    the sign of the saturated voltages' multipliers directly.
 
 Initial guess
-    The energy pump :math:`V = -V_{max}\,\mathrm{sgn}(\dot\alpha\cos\alpha)` (``sgn(0) =
-    +1``: a first kick) simulated at ``guess_dt`` until the pendulum energy
-    (:func:`ripjax.dynamics.pendulum_energy`) first reaches the upright one: that time is
-    :math:`T_0`, and the simulated states and voltages (times 0.8, off the bound) at the
-    nodes start the solver.
+    :math:`T_0` is ``GUESS_FACTOR`` times the first time at which the energy pump
+    :math:`V = -V_{max}\,\mathrm{sgn}(\dot\alpha\cos\alpha)` (``sgn(0) = +1``: a first kick),
+    simulated at ``guess_dt``, brings the pendulum energy
+    (:func:`ripjax.dynamics.pendulum_energy`) to the upright one; the upright target is on
+    the side the pump reached; the nodes start with the pendulum angle linear from 0 to
+    the target (its rate the slope), the arm at rest and ``V = 0`` (as IPOPT's start in
+    :mod:`ripjax.trajopt_casadi`: inside the box, away from the bang-bang arcs).
 
 Everything is pure JAX with static settings (:class:`MinTimeConfig`): :func:`min_time_swingup`
 is jitted and ``jax.vmap`` of it over a batch of :class:`~ripjax.params.PlantParams` solves
@@ -147,8 +151,8 @@ class MinTimeResult(NamedTuple):
     ``bound_kkt``: the worst sign violation of a saturated voltage's multiplier
     (:func:`bound_kkt`, zero or negative when consistent); ``iterations``: Newton steps
     taken; ``alpha_target``: the upright angle aimed at (``pi`` or ``-pi``); ``T_guess``:
-    the pump's time :math:`T_0` [s]; ``multipliers``: :math:`\\lambda + \\rho c` of the
-    equality constraints (scaled units).
+    the starting :math:`T_0` [s] (``GUESS_FACTOR`` times the pump's time);
+    ``multipliers``: :math:`\\lambda + \\rho c` of the equality constraints (scaled units).
     """
 
     T: Any
