@@ -277,7 +277,7 @@ def _constraints(pr: _Problem, z, cfg: MinTimeConfig):
 
 
 def _barrier(pr: _Problem, z, mu):
-    """The log barrier :math:`-\mu \sum_i [\log(hi_i - z_i) + \log(z_i - lo_i)]` of the bounded
+    r"""The log barrier :math:`-\mu \sum_i [\log(hi_i - z_i) + \log(z_i - lo_i)]` of the bounded
     coordinates (``inf`` outside the box), its gradient and Hessian diagonal, and the bound
     multipliers :math:`\mu / (hi_i - z_i)`, :math:`\mu / (z_i - lo_i)`."""
     bnd = pr.hi < UNBOUNDED

@@ -60,6 +60,7 @@ ELSEWHERE = {
     "bench_env": "tests/test_env_experiments.py",
     "rl_es_swingup": "tests/test_env_experiments.py",
     "bench_riccati": "tests/test_riccati.py",
+    "trajopt_min_time": "tests/test_trajopt.py (quick mode: rotpen against the committed numbers)",
     "compare_tuners": "tests/test_compare_tuners.py (problem (a) quick, the committed (a) GA seed 0 and targets)",
 }
 # not yet run by the suite (said here so that the check below stays strict for new scripts)
