@@ -20,7 +20,16 @@ Fits (all from ``qube2-courseware``, fields :data:`ripjax.identify.DEFAULT_FIT`)
 Scores (lower is better, 1 = as good as the reference): on the open-loop unit, the mean of
 the ratios of the median k-step errors (theta at 48 ms, alpha at 96 ms) to the course-ware
 values' (the identification issue's measure); on the swing-up unit, the mean of the ratios
-of the four medians (theta, alpha at 50 and 100 ms) to the ``qube2`` preset's.
+of the four medians (theta, alpha at 50 and 100 ms) to those of the ``qube2`` preset before
+issue 28 (:func:`reference_params`: the fit of those three logs).
+
+3. **the preset fit**: both units, weighted (the open-loop unit's 80 trajectories hold
+   ten times the swing-up unit's segments and would decide every shared field alone),
+   the fields of 1. plus the arm's Coulomb friction ``c_a``, every field shared but the
+   delay: one plant for the rig type. The swing-up unit's weight is chosen from
+   :data:`WEIGHTS` as the one whose fit has the smallest worse score of the two units
+   (converged fits only); its plant with the swing-up unit's loop delay is the ``qube2``
+   preset (:data:`ripjax.params.QUBE2_IDENTIFIED`; the test checks they agree).
 
 The unit-to-unit table sets each field's value on the two units side by side with their
 95 % intervals; the ``qube2-units`` distribution preset (:func:`dist_toml`, written into
@@ -51,6 +60,8 @@ set_host_device_count()  # before JAX starts: the fits' segments run on every co
 import numpy as np  # noqa: E402
 
 import ripjax  # noqa: E402
+import ripjax.params  # noqa: E402
+from ripjax.params import params_from_dict, params_to_dict  # noqa: E402
 from ripjax.identify import DEFAULT_FIT, FitConfig, identify, identify_joint  # noqa: E402
 from ripjax.identify.segments import sample_time  # noqa: E402
 from ripjax.identify.validate import prediction_errors, summarize_errors  # noqa: E402
@@ -59,9 +70,22 @@ from identify_ladder import prbs_logs, realdata_with_prbs  # noqa: E402
 from identify_qube import qube2_logs  # noqa: E402
 
 START = "qube2-courseware"
+# the swing-up unit's reference: the qube2 preset before issue 28 (the fit of its three logs,
+# docs/results/identify_qube.json, "all logs"), whichever values the preset now carries
+REFERENCE = "qube2 before issue 28"
+
+
+def reference_params():
+    import json
+
+    fit = json.loads((OUT / "identify_qube.json").read_text())["qube2"]["all_logs"]["values"]
+    return ripjax.preset(START)._replace(**{f: float(f"{v:.4g}") for f, v in fit.items()})
 OWN = ("delay", "k_s")
 UNITS = ("openloop", "swingup")
 DIST_FIELDS = tuple(f for f in DEFAULT_FIT if f != "delay")
+PRESET_FIELDS = DEFAULT_FIT[:4] + ("c_a",) + DEFAULT_FIT[4:]
+WEIGHTS = (1.5, 1.75, 2.0)  # the swing-up unit's weight in the preset fit (the open-loop unit's: 1)
+PRESET_CFG = FitConfig(max_iter=200)  # the weighted fits need more iterations per round than the default 60
 # the engine simulates an input delay of at most one controller sample (2 ms on qube2)
 DELAY_RANGE = (0.0, 2e-3)
 
@@ -120,7 +144,7 @@ def run(d: Path, *, quick: bool = False) -> dict:
     swing_fit = [swing[0].segment(0, 1500)] if quick else swing
     start = ripjax.preset(START)
     cfg = FitConfig(max_iter=8, rounds=1) if quick else FitConfig()
-    ref_open, ref_swing = _medians(start, held_open), _medians(ripjax.preset("qube2"), swing)
+    ref_open, ref_swing = _medians(start, held_open), _medians(reference_params(), swing)
     units = {}
     fitted = {}
     for name, train in zip(UNITS, (train_open, swing_fit)):
@@ -138,7 +162,7 @@ def run(d: Path, *, quick: bool = False) -> dict:
         t0 = time.perf_counter()
         j1 = identify_joint([train_open, swing_fit], start, labels=UNITS, own=("delay",), cfg=cfg)
         shared_spring = _fit_dict(j1.fit, time.perf_counter() - t0)
-    cands = {"qube2-courseware": start, "qube2 (the preset)": ripjax.preset("qube2")}
+    cands = {"qube2-courseware": start, REFERENCE: reference_params()}
     for name in UNITS:
         cands[f"{name} unit alone"] = fitted[name]
     for name, p in zip(UNITS, j.params):
@@ -150,10 +174,31 @@ def run(d: Path, *, quick: bool = False) -> dict:
     cands["joint, k_s geometric mean of the units'"] = j.shared._replace(k_s=float(math.sqrt(ks[0] * ks[1])),
                                                                            delay=min(j.params[1].delay, DELAY_RANGE[1]))
     table = {k: scores(p, held_open, swing, ref_open, ref_swing) for k, p in cands.items()}
+    preset = None
+    if not quick:
+        scan = []
+        for w in WEIGHTS:
+            t0 = time.perf_counter()
+            jw = identify_joint([train_open, swing_fit], start, labels=UNITS, fields=PRESET_FIELDS, own=("delay",),
+                                weights=[1.0, w], cfg=PRESET_CFG)  # fmt: skip
+            sc = scores(jw.params[1], held_open, swing, ref_open, ref_swing)
+            scan.append(dict(weight=w, fit=_fit_dict(jw.fit, time.perf_counter() - t0), params=params_to_dict(jw.params[1]),
+                             **{k: sc[k] for k in ("openloop", "swingup")}))  # fmt: skip
+            print(f"preset fit, weight {w}: converged {jw.fit.converged}, scores {sc['openloop']:.3f} / "
+                  f"{sc['swingup']:.3f}", flush=True)
+        ok = [x for x in scan if x["fit"]["converged"]]
+        best = min(ok, key=lambda x: max(x["openloop"], x["swingup"])) if ok else None
+        preset = dict(fields=list(PRESET_FIELDS), weights=list(WEIGHTS), scan=scan,
+                      chosen=None if best is None else best["weight"],
+                      values=None if best is None else {f: best["params"][f] for f in PRESET_FIELDS})
+        if best is not None:
+            cands["the preset fit (weighted joint, the swing-up unit's loop)"] = params_from_dict(best["params"])
+            table["the preset fit (weighted joint, the swing-up unit's loop)"] = {
+                **scores(params_from_dict(best["params"]), held_open, swing, ref_open, ref_swing)}
     both = [k for k, s in table.items() if s["openloop"] <= 1.0 and s["swingup"] <= 1.0]
     return dict(start=START, quick=quick, own=list(OWN), train_openloop=[lg.source for lg in train_open],
                 heldout_openloop=[lg.source for lg in held_open], swingup=[lg.source for lg in swing_fit],
-                units=units, joint=joint, joint_shared_spring=shared_spring, scores=table, serves_both=both, dist_toml=dist_toml(units))
+                units=units, joint=joint, joint_shared_spring=shared_spring, preset_fit=preset, scores=table, serves_both=both, dist_toml=dist_toml(units))
 
 
 def markdown(r: dict) -> str:
@@ -181,11 +226,24 @@ def markdown(r: dict) -> str:
               f"{j['iterations']} iterations" + (f"; joint with a shared spring: {conv(r['joint_shared_spring'])}, "
               f"{r['joint_shared_spring']['iterations']} iterations" if r.get("joint_shared_spring") else "") + ".", "",
               "Which parameter set predicts both units? Scores (1 = as good as the reference; open-loop: the "
-              "course-ware values on the held-out trajectories, θ 48 ms and α 96 ms; swing-up: the `qube2` preset on "
-              "its own training logs, θ and α at 50 and 100 ms):", "",
+              "course-ware values on the held-out trajectories, θ 48 ms and α 96 ms; swing-up: the `qube2` preset before "
+              "issue 28 on its own training logs, θ and α at 50 and 100 ms):", "",
               "| parameters | open-loop unit (held out) | swing-up unit (in-sample) |", "|---|---|---|"]
     for k, s in r["scores"].items():
         lines.append(f"| {k} | {s['openloop']:.3f} | {s['swingup']:.3f} |")
+    pf = r.get("preset_fit")
+    if pf:
+        lines += ["", "The preset fit: both units, the swing-up unit weighted, fields "
+                  + ", ".join(f"`{f}`" for f in pf["fields"]) + " shared but the delay; the weight with the smallest "
+                  "worse score (converged fits only):", "",
+                  "| swing-up weight | converged (iterations) | open-loop unit | swing-up unit |", "|---|---|---|---|"]
+        for x in pf["scan"]:
+            mark = " **(chosen)**" if x["weight"] == pf["chosen"] else ""
+            lines.append(f"| {x['weight']:g}{mark} | {'yes' if x['fit']['converged'] else 'NO'} ({x['fit']['iterations']}) | "
+                         f"{x['openloop']:.3f} | {x['swingup']:.3f} |")
+        if pf["values"]:
+            lines += ["", "Its values, the `qube2` preset (the swing-up unit's loop delay):", "",
+                      "| field | value |", "|---|---|"] + [f"| `{f}` | {v:.4g} |" for f, v in pf["values"].items()]
     lines += ["", ("Parameter sets at most 1 on both: " + ", ".join(r["serves_both"]) + ".") if r["serves_both"] else
               "**No parameter set scores at most 1 on both units**: the units differ beyond what one model of the "
               "rig type predicts as well as each unit's own fit (see `docs/identification.md`).", "",

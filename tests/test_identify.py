@@ -547,7 +547,7 @@ def test_units_quick_mode_runs():
 
     r = identify_units.run(REAL, quick=True)
     assert set(r["units"]) == set(identify_units.UNITS)
-    assert r["scores"]["qube2-courseware"]["openloop"] == 1.0 and r["scores"]["qube2 (the preset)"]["swingup"] == 1.0
+    assert r["scores"]["qube2-courseware"]["openloop"] == 1.0 and r["scores"][identify_units.REFERENCE]["swingup"] == 1.0
     assert all(np.isfinite([s["openloop"], s["swingup"]]).all() for s in r["scores"].values())
     assert {f for f in r["joint"]["values"] if "@" in f} == {f"{f}@{u}" for u in identify_units.UNITS
                                                              for f in identify_units.OWN}  # fmt: skip

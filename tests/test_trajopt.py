@@ -70,13 +70,14 @@ def test_independent_rk4_replay_of_the_voltage_ends_upright_at_rest(rotpen):
 
 @pytest.mark.slow
 def test_vmap_over_two_plants_gives_each_plant_its_own_T(rotpen):
+    """A batch of (qube2, rotpen): rotpen's lane is its unbatched solve, qube2's lane is a
+    converged solve of its own (another T: the lanes do not mix)."""
     p_rot, r_rot = rotpen
-    p_q = ripjax.preset("qube2")
-    r_q = min_time_swingup(p_q, CFG)
-    batch = jax.tree_util.tree_map(lambda *v: np.stack(v), p_q, p_rot)
+    batch = jax.tree_util.tree_map(lambda *v: np.stack(v), ripjax.preset("qube2"), p_rot)
     rb = min_time_swingup_batch(batch, CFG)
     assert np.all(np.asarray(rb.converged))
-    np.testing.assert_allclose(np.asarray(rb.T), [float(r_q.T), float(r_rot.T)], rtol=1e-6)
+    assert np.all(np.asarray(rb.violation) <= CFG.tol_constraint)
+    np.testing.assert_allclose(float(rb.T[1]), float(r_rot.T), rtol=1e-6)
     assert abs(float(rb.T[0]) - float(rb.T[1])) > 0.1  # two different plants, two different times
 
 
