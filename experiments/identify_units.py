@@ -234,7 +234,7 @@ def markdown(r: dict) -> str:
     pf = r.get("preset_fit")
     if pf:
         lines += ["", "The preset fit: both units, the swing-up unit weighted, fields "
-                  + ", ".join(f"`{f}`" for f in pf["fields"]) + " shared but the delay; the weight with the smallest "
+                  + ", ".join(f"`{f}`" for f in pf["fields"]) + " (all shared but the delay); the weight with the smallest "
                   "worse score (converged fits only):", "",
                   "| swing-up weight | converged (iterations) | open-loop unit | swing-up unit |", "|---|---|---|---|"]
         for x in pf["scan"]:
