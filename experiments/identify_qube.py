@@ -3,8 +3,9 @@
 1. **QUBE-Servo 2** (``qube2_swingup_samir``: three 10 s closed-loop swing-ups, controller
    not documented). Leave-one-out over the three logs: fit on two, predict the third;
    the k-step prediction errors of the courseware parameters (``qube2-courseware``) and of
-   the fit, side by side. Then one fit on all three: the values the ``qube2`` preset
-   carries (:func:`ripjax.params._qube2`), with their standard errors.
+   the fit, side by side. Then one fit on all three, with its standard errors: the values
+   the ``qube2`` preset carried before issue 28 (now it carries a fit of two units,
+   ``experiments/identify_units.py``; this fit is that script's swing-up reference).
 2. **QUBE-Servo (v1)** (``qube1_balance_decar``: three 20 s PD balance logs with PRBS
    excitation, controller documented exactly). Fit on two logs, hold out the third:
    k-step errors, and the closed-loop replay of the held-out log with its own controller
@@ -147,7 +148,8 @@ def table(r: dict) -> str:
                   f"{_converged(fold)}):", ""]
         lines += hdr + _err_rows(fold["errors_start"], fold["errors_fit"]) + [""]
     a = q2["all_logs"]
-    lines += ["## QUBE-Servo 2, all three logs: the `qube2` preset", "",
+    lines += ["## QUBE-Servo 2, all three logs: the `qube2` preset before issue 28", "",
+              "(The preset now carries a fit of two units: [`identify_units.md`](identify_units.md).)", "",
               "| field | courseware | fitted | standard error | 95 % interval |", "|---|---|---|---|---|"]
     cw = ripjax.preset(START)
     for f in FIELDS:
@@ -174,7 +176,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="re-evaluate the committed fits and compare (writes nothing)")
     ap.add_argument("--out", type=Path, default=OUT, help="folder for the full run's outputs (default: docs/results)")
+    ap.add_argument("--from-json", action="store_true", help="rewrite the markdown from the committed JSON (no fitting)")
     args = ap.parse_args(argv)
+    if args.from_json:
+        r = {k: v for k, v in json.loads((OUT / "identify_qube.json").read_text()).items() if k != "platform"}
+        (args.out / "identify_qube.md").write_text(table(r))
+        return 0
     d = shared_realdata_dir()
     if d is None:
         print("no ../shared/realdata folder (or $RIPJAX_REALDATA): nothing to identify")

@@ -1,10 +1,13 @@
 """From the fit to robust design: identified plant -> sweep over its posterior -> robust tune.
 
-The ``qube2`` preset is the QUBE-Servo 2 identified from real logs
-(``experiments/identify_qube.py``); ``docs/results/identify_qube2_posterior.toml`` is what
-that fit leaves uncertain (a joint normal over the seven fitted fields). Here:
+The plant is the QUBE-Servo 2 swing-up unit as fitted to its three logs
+(``experiments/identify_qube.py``, "all three logs": the ``qube2`` preset before issue 28,
+:func:`plant`); ``docs/results/identify_qube2_posterior.toml`` is what that fit leaves
+uncertain (a joint normal over its fitted fields). (The ``qube2`` preset is now a fit of two
+units, ``experiments/identify_units.py``; its spread between units is the ``qube2-units``
+distribution preset.) Here, with the loops' ``qube2`` defaults:
 
-1. the default ``energy+lqg`` loop on ``qube2`` is swept over 1000 plants drawn from that
+1. the default ``energy+lqg`` loop on that plant is swept over 1000 plants drawn from that
    posterior (swing-up from hanging, ``alpha ~ U(-0.1, 0.1)``, 5 s);
 2. the swing-up and switching settings (``energy.mu``, ``energy.a_max``, ``energy.e_ref``,
    ``supervisor.alpha_switch``) are tuned by the GA with a robust fitness: the mean over 32
@@ -47,6 +50,14 @@ from _results import OUT, add_quick_args, committed, out_dir, report, write_resu
 
 POSTERIOR = OUT / "identify_qube2_posterior.toml"
 LOOP = "energy+lqg"
+
+
+def plant():
+    """The swing-up unit's fit that :data:`POSTERIOR` describes (``identify_qube.json``, all logs, 4 digits)."""
+    import json
+
+    fit = json.loads((OUT / "identify_qube.json").read_text())["qube2"]["all_logs"]["values"]
+    return ripjax.preset("qube2-courseware")._replace(**{f: float(f"{v:.4g}") for f, v in fit.items()})
 N, POP, GENS, ROBUST = 1000, 32, 10, 32
 N_FIRST = 100  # the quick run's slice: the first N_FIRST draws of the sweeps
 
@@ -89,7 +100,7 @@ def settings(best: dict) -> dict:
 
 
 def run(n: int = N, pop: int = POP, gens: int = GENS) -> dict:
-    p = ripjax.preset("qube2")
+    p = plant()
     loop0 = build(LOOP, p, preset_name="qube2")
     t0 = time.perf_counter()
     untuned = sweep_rate(loop0, p, n)
@@ -109,7 +120,7 @@ def quick(out: Path) -> int:
     import jax.numpy as jnp
 
     saved = committed("identify_robust")
-    p = ripjax.preset("qube2")
+    p = plant()
     loop0 = build(LOOP, p, preset_name="qube2")
     first = {}
     for label, loop in (("untuned", loop0), ("tuned", build(LOOP, p, saved["tuned_settings"], preset_name="qube2"))):
@@ -125,7 +136,7 @@ def quick(out: Path) -> int:
 def table(r: dict) -> str:
     u, t = r["untuned"], r["tuned"]
     lines = ["# Identified plant -> posterior sweep -> robust tune (`experiments/identify_robust.py`)", "",
-             f"`{r['loop']}` on the identified `qube2`, swing-up from hanging, over {r['n']} plants drawn from "
+             f"`{r['loop']}` on the QUBE-Servo 2 swing-up unit's fit (the `qube2` preset before issue 28), swing-up from hanging, over {r['n']} plants drawn from "
              "the identification's posterior (`identify_qube2_posterior.toml`).", "",
              "| loop | success | rate | 95 % interval (Wilson) |", "|---|---|---|---|",
              f"| default settings | {u['success']} / {u['accepted']} | {u['rate']:.1%} | "

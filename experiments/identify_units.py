@@ -24,7 +24,7 @@ of the four medians (theta, alpha at 50 and 100 ms) to those of the ``qube2`` pr
 issue 28 (:func:`reference_params`: the fit of those three logs).
 
 3. **the preset fit**: both units, weighted (the open-loop unit's 80 trajectories hold
-   ten times the swing-up unit's segments and would decide every shared field alone),
+   eleven times the swing-up unit's segments and would decide every shared field alone),
    the fields of 1. plus the arm's Coulomb friction ``c_a``, every field shared but the
    delay: one plant for the rig type. The swing-up unit's weight is chosen from
    :data:`WEIGHTS` as the one whose fit has the smallest worse score of the two units

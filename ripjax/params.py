@@ -318,30 +318,28 @@ def _rotpen() -> PlantParams:
     )  # fmt: skip
 
 
-# Fitted on the three QUBE-Servo 2 logs of ../shared/realdata/qube2_swingup_samir by
-# experiments/identify_qube.py ("all three logs"; docs/results/identify_qube.md), 4 digits.
-QUBE2_IDENTIFIED = {"J_p": 1.418e-05, "b_p": 2.564e-05, "c_p": 0.0, "k_t": 0.03608, "b_a": 3.321e-04,
-                    "c_a": 5.998e-04, "delay": 2e-3}
+# Fitted on two QUBE-Servo 2 units at once by experiments/identify_units.py ("the preset
+# fit"; docs/results/identify_units.md), 4 digits.
+QUBE2_IDENTIFIED = {"J_p": 1.804e-05, "b_p": 3.937e-05, "k_t": 0.04273, "b_a": 0.0005898, "c_a": 0.0009904, "k_s": 0.006439, "J_a": 0.0002279, "delay": 0.002}
 
 
 def _qube2() -> PlantParams:
-    """The QUBE-Servo 2 as identified from a real rig's logs (the default preset).
+    """The QUBE-Servo 2 as identified from two real units' logs (the default preset).
 
-    Source: three 10 s closed-loop swing-up logs of a real QUBE-Servo 2
-    (``qube2_swingup_samir`` in ``../shared/realdata``, 2048-count encoders, 2 ms), fitted by
-    ``ripjax identify`` from the course-ware values (:func:`_qube2_courseware`) with the
-    geometry and masses kept: ``experiments/identify_qube.py``, results and standard errors
-    in ``docs/results/identify_qube.md``. Fitted (standard errors in brackets):
-    ``J_p = 1.418e-5`` (7e-7; the course-ware's uniform rod says 3.33e-5: the pendulum
-    swings faster than a uniform rod), ``b_p = 2.56e-5`` (1e-5; the course-ware's 5e-4 is
-    20 times the damping the logs show: a real QUBE pendulum swings freely for many
-    seconds), ``c_p = 0`` (no hinge dry friction seen, 7e-5), ``k_t = 0.0361`` (1.2e-3; it
-    stands for the whole gain voltage -> arm acceleration, ``k_m`` keeps 0.042), ``b_a =
-    3.3e-4`` (9e-5) with dry friction ``c_a = 6.0e-4`` N m (1.6e-4) on the shaft, and an
-    input delay of one 2 ms sample (the fit's upper bound: the logs want at least that).
-    Validated by leaving one log out (k-step prediction errors in the results); the third
-    log, which keeps swinging at up to 9 V, is not predicted better than by the course-ware
-    values.
+    Source: ``experiments/identify_units.py`` (results in ``docs/results/identify_units.md``):
+    one fit, from the course-ware values (:func:`_qube2_courseware`, geometry and masses
+    kept), of two units at once: 80 open-loop trajectories of one unit
+    (``qube2_prbs_proffit_train``, 8 ms) and the three closed-loop swing-ups of another
+    (``qube2_swingup_samir``, 2 ms), the swing-up unit weighted (its 297 segments against
+    3 280), every field shared but the input delay, which belongs to a set-up's loop: the
+    preset carries the swing-up unit's, one 2 ms sample (the 500 Hz loop ripjax's controllers
+    assume). Fitted: ``J_p``, ``b_p``, ``k_t`` (it stands for the whole gain voltage ->
+    arm acceleration, ``k_m`` keeps 0.042), ``b_a``, the shaft's dry friction ``c_a``, an
+    arm spring ``k_s`` (towards ``theta_s = 0``) and the arm inertia ``J_a``. Judged on
+    both units: it predicts the open-loop unit's held-out trajectories better than the
+    course-ware values, and the swing-up unit's logs better than the preset it replaces
+    (the fit of those logs alone); neither unit's own fit does both. The units themselves
+    differ (the unit-to-unit table there; ``--dist-preset qube2-units``).
     """
     return _qube2_courseware()._replace(**QUBE2_IDENTIFIED)
 

@@ -10,6 +10,8 @@ quote; their timings are not compared.
 
 import importlib.util
 import json
+
+import numpy as np
 import sys
 import warnings
 from pathlib import Path
@@ -162,6 +164,9 @@ def test_exp2_draws_the_success_maps_of_the_committed_grid(tmp_path):
     """The full run's last step (not in its quick mode): it once failed on every full run."""
     maps = _load("exp2_alqg_vs_lqg").success_maps(tmp_path)
     assert sorted(maps) == ["qube2 L1-LQG", "qube2 LQG", "rotpen L1-LQG", "rotpen LQG"]
-    assert "(14.8% of 162)" in maps["qube2 L1-LQG"]
+    grid = json.loads((ROOT / "docs/results/l1_vs_lqg_masses.json").read_text())["qube2"]
+    pp = grid["l1-lqg (gradient, thesis Γ = 1.5)"]["per_plant"]
+    share = np.mean(np.asarray(pp["success"], float))  # recomputed from the per-plant flags
+    assert f"({share:.1%} of {len(pp['success'])})" in maps["qube2 L1-LQG"]
     for v in maps.values():
         assert (tmp_path / v.split()[0]).stat().st_size > 0

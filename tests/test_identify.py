@@ -244,13 +244,17 @@ def test_cli_identify_refusals_are_one_line(synthetic_csvs, tmp_path, capsys, ar
 
 
 def test_qube2_preset_carries_the_committed_identification():
-    """The default preset's fitted fields are the committed all-logs fit (to its 4 digits)."""
+    """The default preset's fitted fields are the committed preset fit of two units (to its 4
+    digits), which converged and predicts both units no worse than the references."""
     from ripjax.params import QUBE2_IDENTIFIED
 
-    fit = json.loads((ROOT / "docs/results/identify_qube.json").read_text())["qube2"]["all_logs"]["values"]
-    assert set(QUBE2_IDENTIFIED) == set(fit)
+    r = json.loads((ROOT / "docs/results/identify_units.json").read_text())
+    pf = r["preset_fit"]
+    chosen = [x for x in pf["scan"] if x["weight"] == pf["chosen"]][0]
+    assert chosen["fit"]["converged"] and max(chosen["openloop"], chosen["swingup"]) <= 1.0
+    assert set(QUBE2_IDENTIFIED) == set(pf["values"])
     p = ripjax.preset("qube2")
-    for f, v in fit.items():
+    for f, v in pf["values"].items():
         assert getattr(p, f) == float(f"{v:.4g}"), f
     assert ripjax.preset("qube2-courseware").b_p == 5e-4
 
