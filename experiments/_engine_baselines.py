@@ -63,6 +63,7 @@ class Loop:
                 f(p.b_a), f(p.b_p), f(p.m_p) * f(p.g) * f(p.l_1),  # 3, 4, 5
                 f(p.c_a), f(p.c_p), 1.0 / f(p.omega_c),  # 6, 7, 8
                 f(k_u), f(k_th), f(p.V_off), f(p.V_max),  # 9..12
+                f(p.k_s), f(p.theta_s),  # 13, 14: the arm spring -k_s (theta - theta_s)
             ],
             self.dtype,
         )  # fmt: skip
@@ -99,15 +100,15 @@ def numpy_rollout(lp: Loop, x0, n_ticks: int | None = None):
     F = lp.dtype.type
     x = np.array(x0, lp.dtype).T.copy()  # (4, B)
     B = x.shape[1]
-    jh, kk, m0, ba, bp, mgl, ca, cp, iw, ku, kth, voff, vmax = c
+    jh, kk, m0, ba, bp, mgl, ca, cp, iw, ku, kth, voff, vmax, ks, ths = c
 
-    def deriv(thd, al, ald, v):
+    def deriv(th, thd, al, ald, v):
         s, co = np.sin(al), np.cos(al)
         tau = ku * np.clip(v + voff, -vmax, vmax) - kth * thd
         s2 = F(2) * s * co
         m11 = m0 + jh * s * s
         m12 = kk * co
-        r1 = tau - ba * thd - jh * s2 * thd * ald + kk * s * ald * ald - ca * np.tanh(thd * iw)
+        r1 = tau - ba * thd - jh * s2 * thd * ald + kk * s * ald * ald - ca * np.tanh(thd * iw) - ks * (th - ths)
         r2 = -bp * ald + F(0.5) * jh * s2 * thd * thd - mgl * s - cp * np.tanh(ald * iw)
         det = m11 * jh - m12 * m12
         return (jh * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det
@@ -131,10 +132,10 @@ def numpy_rollout(lp: Loop, x0, n_ticks: int | None = None):
             fj = lp.f_delay[j]
             v = fj * u_prev + (F(1) - fj) * u_app
             th, thd, al, ald = x
-            a1, b1 = deriv(thd, al, ald, v)
-            a2, b2 = deriv(thd + h2 * a1, al + h2 * ald, ald + h2 * b1, v)
-            a3, b3 = deriv(thd + h2 * a2, al + h2 * (ald + h2 * b1), ald + h2 * b2, v)
-            a4, b4 = deriv(thd + h * a3, al + h * (ald + h2 * b2), ald + h * b3, v)
+            a1, b1 = deriv(th, thd, al, ald, v)
+            a2, b2 = deriv(th + h2 * thd, thd + h2 * a1, al + h2 * ald, ald + h2 * b1, v)
+            a3, b3 = deriv(th + h2 * (thd + h2 * a1), thd + h2 * a2, al + h2 * (ald + h2 * b1), ald + h2 * b2, v)
+            a4, b4 = deriv(th + h * (thd + h2 * a2), thd + h * a3, al + h * (ald + h2 * b2), ald + h * b3, v)
             x = np.stack([
                 th + h6 * (thd + F(2) * (thd + h2 * a1) + F(2) * (thd + h2 * a2) + (thd + h * a3)),
                 thd + h6 * (a1 + F(2) * a2 + F(2) * a3 + a4),
@@ -199,14 +200,14 @@ def _make_kernel(F, S, C, pi_hi, pi_lo):
         return p / q
 
     @njit
-    def deriv(c, thd, al, ald, v):
+    def deriv(c, th, thd, al, ald, v):
         s, co = sincos(al)
         vv = min(max(v + c[11], -c[12]), c[12])
         tau = c[9] * vv - c[10] * thd
         s2 = TWO * s * co
         m11 = c[2] + c[0] * s * s
         m12 = c[1] * co
-        r1 = tau - c[3] * thd - c[0] * s2 * thd * ald + c[1] * s * ald * ald - c[6] * tanh(thd * c[8])
+        r1 = tau - c[3] * thd - c[0] * s2 * thd * ald + c[1] * s * ald * ald - c[6] * tanh(thd * c[8]) - c[13] * (th - c[14])
         r2 = -c[4] * ald + HALF * c[0] * s2 * thd * thd - c[5] * s - c[7] * tanh(ald * c[8])
         det = m11 * c[0] - m12 * m12
         return (c[0] * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det
@@ -262,10 +263,12 @@ def _make_kernel(F, S, C, pi_hi, pi_lo):
                     for i in range(n):
                         v = fj * up[i] + (ONE - fj) * ua[i]
                         t0, t1, t2, t3 = th[i], thd[i], al[i], ald[i]
-                        a1_, b1_ = deriv(c, t1, t2, t3, v)
-                        a2_, b2_ = deriv(c, t1 + h2 * a1_, t2 + h2 * t3, t3 + h2 * b1_, v)
-                        a3_, b3_ = deriv(c, t1 + h2 * a2_, t2 + h2 * (t3 + h2 * b1_), t3 + h2 * b2_, v)
-                        a4_, b4_ = deriv(c, t1 + h * a3_, t2 + h * (t3 + h2 * b2_), t3 + h * b3_, v)
+                        a1_, b1_ = deriv(c, t0, t1, t2, t3, v)
+                        a2_, b2_ = deriv(c, t0 + h2 * t1, t1 + h2 * a1_, t2 + h2 * t3, t3 + h2 * b1_, v)
+                        a3_, b3_ = deriv(c, t0 + h2 * (t1 + h2 * a1_), t1 + h2 * a2_, t2 + h2 * (t3 + h2 * b1_),
+                                         t3 + h2 * b2_, v)
+                        a4_, b4_ = deriv(c, t0 + h * (t1 + h2 * a2_), t1 + h * a3_, t2 + h * (t3 + h2 * b2_),
+                                         t3 + h * b3_, v)
                         th[i] = t0 + h6 * (t1 + TWO * (t1 + h2 * a1_) + TWO * (t1 + h2 * a2_) + (t1 + h * a3_))
                         thd[i] = t1 + h6 * (a1_ + TWO * a2_ + TWO * a3_ + a4_)
                         al[i] = t2 + h6 * (t3 + TWO * (t3 + h2 * b1_) + TWO * (t3 + h2 * b2_) + (t3 + h * b3_))

@@ -15,7 +15,10 @@ with :math:`c_0 = \cos\alpha_{eq} = \pm1`, :math:`k = m_p l_a l_1`,
 
 .. math::
     M_0 \ddot{\delta q} + \mathrm{diag}(b_a + K_\theta, b_p)\,\dot{\delta q}
-    + \mathrm{diag}(0, c_0 m_p g l_1)\,\delta q = [K_u, 0]^T \delta V .
+    + \mathrm{diag}(k_s, c_0 m_p g l_1)\,\delta q = [K_u, 0]^T \delta V ,
+
+with :math:`k_s` the arm spring (``PlantParams.k_s``, towards ``theta_s``: the named
+equilibria are ones for ``theta_s = 0``).
 """
 
 from __future__ import annotations
@@ -163,9 +166,12 @@ def analytic_linearization(p: PlantParams, at: str = "upright") -> LinearModel:
     k_u, k_th = motor_gains(p)
     d1, d2 = p.b_a + k_th, p.b_p
     kg = c0 * p.m_p * p.g * p.l_1  # stiffness of the alpha equation
+    ks = p.k_s  # stiffness of the theta equation (the arm spring)
     # q_ddot = M0^-1 (-D q_dot - K q + B0 u),  M0^-1 = [[m22, -m12], [-m12, m11]] / det
     a = np.zeros((4, 4))
     a[0, 1] = a[2, 3] = 1.0
+    a[1, 0] = -m22 * ks / det
+    a[3, 0] = m12 * ks / det
     a[1, 1] = -m22 * d1 / det
     a[1, 2] = m12 * kg / det
     a[1, 3] = m12 * d2 / det

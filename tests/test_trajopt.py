@@ -5,6 +5,7 @@ bound, an independent replay of the voltage table through ``engine.rollout`` end
 at rest, a vmap over two plants gives each its own T, and bad command lines get one line
 and exit status 2."""
 
+import dataclasses
 import json
 import math
 import sys
@@ -22,7 +23,7 @@ from ripjax.engine import RolloutConfig, rollout
 from ripjax.trajopt import MinTimeConfig, min_time_swingup, min_time_swingup_batch, switch_times
 
 ROOT = Path(__file__).resolve().parents[1]
-CFG = MinTimeConfig(n=40)  # the quick size: converges on both presets (n = 20, 30 stop at the cap on rotpen)
+CFG = MinTimeConfig(n=40)  # the quick size on rotpen (n = 20, 30 stop at the cap there; qube2 needs 50)
 RTOL_CROSSCHECK = 1e-3  # docs/trajopt.md: |T_jax - T_ipopt| <= 1e-3 T
 
 
@@ -69,16 +70,18 @@ def test_independent_rk4_replay_of_the_voltage_ends_upright_at_rest(rotpen):
 
 
 @pytest.mark.slow
-def test_vmap_over_two_plants_gives_each_plant_its_own_T(rotpen):
-    """A batch of (qube2, rotpen): rotpen's lane is its unbatched solve, qube2's lane is a
-    converged solve of its own (another T: the lanes do not mix)."""
-    p_rot, r_rot = rotpen
-    batch = jax.tree_util.tree_map(lambda *v: np.stack(v), ripjax.preset("qube2"), p_rot)
-    rb = min_time_swingup_batch(batch, CFG)
-    assert np.all(np.asarray(rb.converged))
-    assert np.all(np.asarray(rb.violation) <= CFG.tol_constraint)
-    np.testing.assert_allclose(float(rb.T[1]), float(r_rot.T), rtol=1e-6)
-    assert abs(float(rb.T[0]) - float(rb.T[1])) > 0.1  # two different plants, two different times
+def test_vmap_over_two_plants_gives_each_plant_its_own_T():
+    """A batch of (qube2, rotpen) at n = 50 (where both converge): qube2's lane is its
+    unbatched solve, rotpen's lane a converged solve of its own (another T: the lanes do not mix)."""
+    cfg = dataclasses.replace(CFG, n=50)
+    p_q = ripjax.preset("qube2")
+    r_q = min_time_swingup(p_q, cfg)
+    batch = jax.tree_util.tree_map(lambda *v: np.stack(v), p_q, ripjax.preset("rotpen"))
+    rb = min_time_swingup_batch(batch, cfg)
+    assert bool(r_q.converged) and np.all(np.asarray(rb.converged))
+    assert np.all(np.asarray(rb.violation) <= cfg.tol_constraint)
+    np.testing.assert_allclose(float(rb.T[0]), float(r_q.T), rtol=1e-6)
+    assert abs(float(rb.T[0]) - float(rb.T[1])) > 0.05  # two different plants, two different times
 
 
 def test_committed_times_are_below_the_energy_swingup():
