@@ -3,9 +3,9 @@
 1. **QUBE-Servo 2** (``qube2_swingup_samir``: three 10 s closed-loop swing-ups, controller
    not documented). Leave-one-out over the three logs: fit on two, predict the third;
    the k-step prediction errors of the courseware parameters (``qube2-courseware``) and of
-   the fit, side by side. Then one fit on all three, with its standard errors: the values
-   the ``qube2`` preset carried before issue 28 (now it carries a fit of two units,
-   ``experiments/identify_units.py``; this fit is that script's swing-up reference).
+   the fit, side by side. Then one fit on all three, with its standard errors (before
+   issue 28 this fit, by the solver of the time, not converged, was the ``qube2`` preset;
+   now the preset is a fit of two units, ``experiments/identify_units.py``).
 2. **QUBE-Servo (v1)** (``qube1_balance_decar``: three 20 s PD balance logs with PRBS
    excitation, controller documented exactly). Fit on two logs, hold out the third:
    k-step errors, and the closed-loop replay of the held-out log with its own controller
@@ -148,8 +148,9 @@ def table(r: dict) -> str:
                   f"{_converged(fold)}):", ""]
         lines += hdr + _err_rows(fold["errors_start"], fold["errors_fit"]) + [""]
     a = q2["all_logs"]
-    lines += ["## QUBE-Servo 2, all three logs: the `qube2` preset before issue 28", "",
-              "(The preset now carries a fit of two units: [`identify_units.md`](identify_units.md).)", "",
+    lines += ["## QUBE-Servo 2, all three logs", "",
+              "(The `qube2` preset is a fit of two units: [`identify_units.md`](identify_units.md); its posterior "
+              "for the sweeps of `experiments/identify_robust.py` is this fit's.)", "",
               "| field | courseware | fitted | standard error | 95 % interval |", "|---|---|---|---|---|"]
     cw = ripjax.preset(START)
     for f in FIELDS:

@@ -1,8 +1,7 @@
 """From the fit to robust design: identified plant -> sweep over its posterior -> robust tune.
 
 The plant is the QUBE-Servo 2 swing-up unit as fitted to its three logs
-(``experiments/identify_qube.py``, "all three logs": the ``qube2`` preset before issue 28,
-:func:`plant`); ``docs/results/identify_qube2_posterior.toml`` is what that fit leaves
+(``experiments/identify_qube.py``, "all three logs", :func:`plant`); ``docs/results/identify_qube2_posterior.toml`` is what that fit leaves
 uncertain (a joint normal over its fitted fields). (The ``qube2`` preset is now a fit of two
 units, ``experiments/identify_units.py``; its spread between units is the ``qube2-units``
 distribution preset.) Here, with the loops' ``qube2`` defaults:
@@ -136,7 +135,7 @@ def quick(out: Path) -> int:
 def table(r: dict) -> str:
     u, t = r["untuned"], r["tuned"]
     lines = ["# Identified plant -> posterior sweep -> robust tune (`experiments/identify_robust.py`)", "",
-             f"`{r['loop']}` on the QUBE-Servo 2 swing-up unit's fit (the `qube2` preset before issue 28), swing-up from hanging, over {r['n']} plants drawn from "
+             f"`{r['loop']}` on the QUBE-Servo 2 swing-up unit's fit (`identify_qube.md`, all three logs), swing-up from hanging, over {r['n']} plants drawn from "
              "the identification's posterior (`identify_qube2_posterior.toml`).", "",
              "| loop | success | rate | 95 % interval (Wilson) |", "|---|---|---|---|",
              f"| default settings | {u['success']} / {u['accepted']} | {u['rate']:.1%} | "

@@ -21,7 +21,7 @@ Scores (lower is better, 1 = as good as the reference): on the open-loop unit, t
 the ratios of the median k-step errors (theta at 48 ms, alpha at 96 ms) to the course-ware
 values' (the identification issue's measure); on the swing-up unit, the mean of the ratios
 of the four medians (theta, alpha at 50 and 100 ms) to those of the ``qube2`` preset before
-issue 28 (:func:`reference_params`: the fit of those three logs).
+issue 28 (:func:`reference_params`: the old solver's fit of those three logs).
 
 3. **the preset fit**: both units, weighted (the open-loop unit's 80 trajectories hold
    eleven times the swing-up unit's segments and would decide every shared field alone),
@@ -70,16 +70,18 @@ from identify_ladder import prbs_logs, realdata_with_prbs  # noqa: E402
 from identify_qube import qube2_logs  # noqa: E402
 
 START = "qube2-courseware"
-# the swing-up unit's reference: the qube2 preset before issue 28 (the fit of its three logs,
-# docs/results/identify_qube.json, "all logs"), whichever values the preset now carries
+# the swing-up unit's reference: the qube2 preset before issue 28 (the fit of its three logs
+# by the solver before issue 28, as docs/results/identify_qube.json held it until then)
 REFERENCE = "qube2 before issue 28"
+REFERENCE_VALUES = {"J_p": 1.418e-05, "b_p": 2.564e-05, "c_p": 0.0, "k_t": 0.03608, "b_a": 3.321e-04,
+                    "c_a": 5.998e-04, "delay": 2e-3}
 
 
 def reference_params():
-    import json
+    """The ``qube2`` preset before issue 28: :data:`REFERENCE_VALUES` on the course-ware values."""
+    return ripjax.preset(START)._replace(**REFERENCE_VALUES)
 
-    fit = json.loads((OUT / "identify_qube.json").read_text())["qube2"]["all_logs"]["values"]
-    return ripjax.preset(START)._replace(**{f: float(f"{v:.4g}") for f, v in fit.items()})
+
 OWN = ("delay", "k_s")
 UNITS = ("openloop", "swingup")
 DIST_FIELDS = tuple(f for f in DEFAULT_FIT if f != "delay")

@@ -174,6 +174,14 @@ def test_identify_qube_committed_numbers_reproduce():
         np.testing.assert_allclose(np.array(_flat(got)), np.array(_flat(want)), rtol=1e-6, err_msg=name)
 
 
+def test_identify_qube_committed_fits_converged():
+    """docs/results/identify_qube.json: every fold, the all-logs fit and the v1 fit converged
+    (a non-converged committed fit fails here)."""
+    r = json.loads((ROOT / "docs/results/identify_qube.json").read_text())
+    fits = [*r["qube2"]["folds"], r["qube2"]["all_logs"], r["qube1"]]
+    assert len(fits) == 5 and all(f["converged"] for f in fits), [f["converged"] for f in fits]
+
+
 def _flat(v):
     if isinstance(v, dict):
         return [x for k in sorted(v) for x in _flat(v[k])]
@@ -421,6 +429,8 @@ def test_an_interval_that_overflows_is_refused_in_one_line(qube2):
         _check_intervals(bad)
     assert len(str(e.value).splitlines()) == 1
     _check_intervals(res)  # an identified field passes
+    lo, _ = res.space.z_bounds()
+    _check_intervals(bad._replace(z=lo.copy()))  # one held on its bound is reported there, not refused
 
 
 # ------------------------------------------------------------------ the model ladder (issue 28)

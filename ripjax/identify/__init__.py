@@ -113,11 +113,16 @@ def check_identifiable(logs: Sequence, fields: Sequence[str], heldout: Sequence 
 
 
 def _check_intervals(res: FitResult, level: float = 0.95) -> None:
-    """Refuse a fit whose interval overflows: the field is not identified by the logs."""
+    """Refuse a fit whose interval overflows: the field is not identified by the logs. A field
+    that ended on a bound is exempt: the fit reports it there (:meth:`FitResult.warnings`),
+    and its interval, which says nothing, is reported as unbounded, not computed."""
     from scipy.stats import norm
 
     q = float(norm.ppf(0.5 + level / 2))
+    on_bound = res.at_bound()
     for i, f in enumerate(res.space.fields):
+        if on_bound[f]:
+            continue
         se = float(res.se_z[i])
         hi = res.z[i] + q * se
         if not math.isfinite(se) or (res.space.scale[i] == "log" and hi > 700.0):
