@@ -29,7 +29,9 @@ issue 28 (:func:`reference_params`: the old solver's fit of those three logs).
    delay: one plant for the rig type. The swing-up unit's weight is chosen from
    :data:`WEIGHTS` as the one whose fit has the smallest worse score of the two units
    (converged fits only); its plant with the swing-up unit's loop delay is the ``qube2``
-   preset (:data:`ripjax.params.QUBE2_IDENTIFIED`; the test checks they agree).
+   preset (:data:`ripjax.params.QUBE2_IDENTIFIED`; the test checks they agree), and what
+   that fit leaves uncertain about it is ``docs/results/identify_units_qube2_posterior.toml``
+   (``ripjax sweep --dist``: a joint normal over its fields off their bounds).
 
 The unit-to-unit table sets each field's value on the two units side by side with their
 95 % intervals; the ``qube2-units`` distribution preset (:func:`dist_toml`, written into
@@ -37,7 +39,7 @@ the results and carried by :mod:`ripjax.distributions`: the test checks they agr
 each field between the two units' intervals. ``--from-json`` rewrites the preset text and
 the markdown from the committed JSON (no fitting).
 
-Outputs: ``docs/results/identify_units.{json,md}``. Run: ``python
+Outputs: ``docs/results/identify_units.{json,md}`` and the posterior above. Run: ``python
 experiments/identify_units.py`` (three fits: about 2 minutes on 2 cores); ``--quick``
 (6 + 1 logs, a few iterations, nothing written) is what the test suite runs.
 """
@@ -63,6 +65,7 @@ import ripjax  # noqa: E402
 import ripjax.params  # noqa: E402
 from ripjax.params import params_from_dict, params_to_dict  # noqa: E402
 from ripjax.identify import DEFAULT_FIT, FitConfig, identify, identify_joint  # noqa: E402
+from ripjax.identify.report import posterior_toml  # noqa: E402
 from ripjax.identify.segments import sample_time  # noqa: E402
 from ripjax.identify.validate import prediction_errors, summarize_errors  # noqa: E402
 from _results import OUT, write_results  # noqa: E402
@@ -90,6 +93,7 @@ WEIGHTS = (1.5, 1.75, 2.0)  # the swing-up unit's weight in the preset fit (the 
 PRESET_CFG = FitConfig(max_iter=200)  # the weighted fits need more iterations per round than the default 60
 # the engine simulates an input delay of at most one controller sample (2 ms on qube2)
 DELAY_RANGE = (0.0, 2e-3)
+POSTERIOR = OUT / "identify_units_qube2_posterior.toml"  # the preset fit's uncertainty (the swing-up unit's view)
 
 
 def _medians(p, logs) -> list[float]:
@@ -178,12 +182,13 @@ def run(d: Path, *, quick: bool = False) -> dict:
     table = {k: scores(p, held_open, swing, ref_open, ref_swing) for k, p in cands.items()}
     preset = None
     if not quick:
-        scan = []
+        scan, fits = [], {}
         for w in WEIGHTS:
             t0 = time.perf_counter()
             jw = identify_joint([train_open, swing_fit], start, labels=UNITS, fields=PRESET_FIELDS, own=("delay",),
                                 weights=[1.0, w], cfg=PRESET_CFG)  # fmt: skip
             sc = scores(jw.params[1], held_open, swing, ref_open, ref_swing)
+            fits[w] = jw
             scan.append(dict(weight=w, fit=_fit_dict(jw.fit, time.perf_counter() - t0), params=params_to_dict(jw.params[1]),
                              **{k: sc[k] for k in ("openloop", "swingup")}))  # fmt: skip
             print(f"preset fit, weight {w}: converged {jw.fit.converged}, scores {sc['openloop']:.3f} / "
@@ -192,7 +197,8 @@ def run(d: Path, *, quick: bool = False) -> dict:
         best = min(ok, key=lambda x: max(x["openloop"], x["swingup"])) if ok else None
         preset = dict(fields=list(PRESET_FIELDS), weights=list(WEIGHTS), scan=scan,
                       chosen=None if best is None else best["weight"],
-                      values=None if best is None else {f: best["params"][f] for f in PRESET_FIELDS})
+                      values=None if best is None else {f: best["params"][f] for f in PRESET_FIELDS},
+                      posterior_toml=None if best is None else posterior_toml(fits[best["weight"]].group_fit("swingup")))
         if best is not None:
             cands["the preset fit (weighted joint, the swing-up unit's loop)"] = params_from_dict(best["params"])
             table["the preset fit (weighted joint, the swing-up unit's loop)"] = {
@@ -275,6 +281,8 @@ def main(argv=None) -> int:
         print(markdown(r))
     else:
         write_results("identify_units", r, markdown(r), args.out)
+        if r["preset_fit"] and r["preset_fit"]["posterior_toml"]:
+            (args.out / POSTERIOR.name).write_text(r["preset_fit"]["posterior_toml"])
     return 0
 
 

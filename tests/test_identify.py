@@ -608,3 +608,43 @@ def test_a_group_weighted_2_counts_as_its_logs_given_twice(qube2):
     assert weighted.values()["k_t"] > plain.values()["k_t"] + 1e-4
     with pytest.raises(ValueError, match="one positive, finite weight per group"):
         fit_joint(space, [grp(a), grp(b)], cfg, weights=[1.0, 0.0])
+
+
+def test_a_joint_fits_group_view_is_that_groups_plant_and_covariance_block(qube2):
+    """JointIdentification.group_fit: the shared fields and the group's own, named as plant
+    fields, the covariance block of exactly those, and a posterior file that parses."""
+    from ripjax.distributions import parse_dist
+    from ripjax.identify import identify_joint
+    from ripjax.identify.report import posterior_toml
+    import tomllib
+
+    a = [synthetic_log(qube2._replace(delay=1e-3), 41, duration=0.8)[0]]
+    b = [synthetic_log(qube2._replace(delay=1.5e-3), 42, duration=0.8)[0]]
+    r = identify_joint([a, b], qube2, labels=["x", "y"], fields=("b_p", "k_t", "delay"), cfg=FitConfig(max_iter=20))
+    g = r.group_fit("y")
+    assert g.space.fields == ("b_p", "k_t", "delay") and g.params == r.params[1]
+    j = [r.fit.space.fields.index(f) for f in ("b_p", "k_t", "delay@y")]
+    np.testing.assert_array_equal(g.cov_z, r.fit.cov_z[np.ix_(j, j)])
+    assert g.values()["delay"] == pytest.approx(r.params[1].delay, rel=1e-12)
+    parse_dist(tomllib.loads(posterior_toml(g)))
+    with pytest.raises(IdentifyError, match="no group 'z'"):
+        r.group_fit("z")
+
+
+def test_the_qube2_posterior_is_the_preset_fits_and_centred_on_the_preset():
+    """docs/results/identify_units_qube2_posterior.toml is the text the full run wrote from the
+    preset fit, parses as a distribution, and its mean is the qube2 preset (to its 4 digits)."""
+    import tomllib
+
+    from ripjax.distributions import parse_dist
+
+    r = json.loads((ROOT / "docs/results/identify_units.json").read_text())
+    text = (ROOT / "docs/results/identify_units_qube2_posterior.toml").read_text()
+    assert text == r["preset_fit"]["posterior_toml"]
+    table = tomllib.loads(text)
+    parse_dist(table).resolve(ripjax.preset("qube2"))
+    mv, p = table["mvnormal"], ripjax.preset("qube2")
+    assert set(mv["fields"]) <= set(r["preset_fit"]["values"]) and len(mv["fields"]) >= 5
+    for f, lg, m in zip(mv["fields"], mv["log"], mv["mean"]):
+        v = math.exp(m) if lg else m
+        assert v == pytest.approx(getattr(p, f), rel=1e-3), f

@@ -182,6 +182,23 @@ class JointIdentification(NamedTuple):
     errors_fit: dict  # {label: the same, the group's fitted parameters}
     seconds: float
 
+    def group_fit(self, label: str) -> FitResult:
+        """The fit as group ``label`` sees it: its fields (the shared ones and its own, named
+        as plant fields), their values and covariance block, ``params`` its plant; for
+        :func:`~ripjax.identify.report.posterior_toml` and the other one-group reports."""
+        if label not in self.labels:
+            raise IdentifyError(f"group_fit: no group {label!r} (groups: {', '.join(self.labels)})")
+        sp = self.fit.space
+        idx = [i for i, f in enumerate(sp.fields) if "@" not in f or f.endswith("@" + label)]
+        names = tuple(sp.fields[i].split("@")[0] for i in idx)
+        sub = FitSpace(fields=names, scale=tuple(sp.scale[i] for i in idx), unit=tuple(sp.unit[i] for i in idx),
+                       lower=tuple(sp.lower[i] for i in idx), upper=tuple(sp.upper[i] for i in idx),
+                       base=self.params[self.labels.index(label)])
+        ix = np.ix_(idx, idx)
+        return self.fit._replace(space=sub, z=self.fit.z[idx], params=self.params[self.labels.index(label)],
+                                 cov_z=self.fit.cov_z[ix], cov_z_model=self.fit.cov_z_model[ix],
+                                 cov_z_sandwich=self.fit.cov_z_sandwich[ix], groups=None)
+
 
 def identify_joint(
     groups: Sequence[Sequence],
