@@ -99,6 +99,12 @@ def committed(name: str) -> dict:
     return json.loads((OUT / f"{name}.json").read_text())
 
 
+def committed_run(name: str) -> dict:
+    """The committed results of ``NAME`` as the script's ``run`` returned them (without the
+    platform :func:`write_results` adds): what a ``--from-json`` rewrite renders again."""
+    return {k: v for k, v in committed(name).items() if k != "platform"}
+
+
 def differences(fresh, saved, rtol: float = 1e-9, atol: float = 1e-12, path: str = "") -> list[str]:
     """Where ``fresh`` (a recomputed part of a run) disagrees with ``saved`` (the committed
     results): every key of ``fresh`` (but :data:`NOT_COMPARED`) must be in ``saved`` with

@@ -45,7 +45,7 @@ from ripjax.identify.report import posterior_toml  # noqa: E402
 from ripjax.identify.segments import sample_time  # noqa: E402
 from ripjax.identify.validate import prediction_errors, summarize_errors  # noqa: E402
 from ripjax.params import params_from_dict, params_to_dict  # noqa: E402
-from _results import OUT, differences, write_results  # noqa: E402
+from _results import OUT, committed_run, differences, write_results  # noqa: E402
 
 FIELDS = ("J_p", "b_p", "c_p", "k_t", "b_a", "c_a", "delay")
 POSTERIOR = OUT / "identify_qube2_posterior.toml"  # the all-logs fit's uncertainty (experiments/identify_robust.py)
@@ -180,7 +180,7 @@ def main(argv=None) -> int:
     ap.add_argument("--from-json", action="store_true", help="rewrite the markdown from the committed JSON (no fitting)")
     args = ap.parse_args(argv)
     if args.from_json:
-        r = {k: v for k, v in json.loads((OUT / "identify_qube.json").read_text()).items() if k != "platform"}
+        r = committed_run("identify_qube")
         (args.out / "identify_qube.md").write_text(table(r))
         return 0
     d = shared_realdata_dir()

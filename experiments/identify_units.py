@@ -68,7 +68,7 @@ from ripjax.identify import DEFAULT_FIT, FitConfig, identify, identify_joint  # 
 from ripjax.identify.report import posterior_toml  # noqa: E402
 from ripjax.identify.segments import sample_time  # noqa: E402
 from ripjax.identify.validate import prediction_errors, summarize_errors  # noqa: E402
-from _results import OUT, write_results  # noqa: E402
+from _results import OUT, committed_run, write_results  # noqa: E402
 from identify_ladder import prbs_logs, realdata_with_prbs  # noqa: E402
 from identify_qube import qube2_logs  # noqa: E402
 
@@ -267,9 +267,7 @@ def main(argv=None) -> int:
     ap.add_argument("--from-json", action="store_true", help="rewrite the preset text and the markdown from the committed JSON")
     args = ap.parse_args(argv)
     if args.from_json:
-        import json
-
-        r = {k: v for k, v in json.loads((OUT / "identify_units.json").read_text()).items() if k != "platform"}
+        r = committed_run("identify_units")
         r["dist_toml"] = dist_toml(r["units"])
         write_results("identify_units", r, markdown(r), args.out)
         return 0
