@@ -18,6 +18,7 @@ from .controllers.base import Controller
 from .engine import RolloutConfig, RolloutResult, check_delay, default_key, simulate
 from .engine import _cast_floating as cast_floats  # the one copy: floating leaves to a dtype, others kept
 from .params import PlantParams
+from .residual import residual_base_ndims
 from .sensors import Sensor
 
 __all__ = ["ALIGN", "AxesKey", "batch_keys", "cast_floats", "pad_batch", "prepare_batch", "resolve_batch", "rollout_batch"]
@@ -54,6 +55,13 @@ def pad_batch(axes, b: int, bp: int, params, gains, x0, keys, sensor):
     params, gains = _pad(params, p_ax, b, bp), _pad(gains, g_ax, b, bp)
     x0, keys = _pad(x0, x_ax, b, bp), _pad(keys, 0, b, bp)
     return params, gains, x0, keys, (None if sensor is None else _pad(sensor, s_ax, b, bp))
+
+
+def plant_leaf_ndims(params: PlantParams) -> list[int]:
+    """The dimensions of each leaf of one unbatched plant: 0 for a physical field, the
+    residual's own (:func:`ripjax.residual.residual_base_ndims`) for a gray-box plant's MLP."""
+    n = len(jax.tree_util.tree_leaves(params._replace(residual=None)))
+    return [0] * n + (list(residual_base_ndims()) if params.residual is not None else [])
 
 
 def _batch_axes(tree, base_ndim: Callable[[Any], int]):
@@ -125,7 +133,7 @@ def resolve_batch(params, gains, x0, sensor, gains_base, who: str):
     ``params``, ``gains``, ``x0`` and ``sensor``, and the batch size. See
     :func:`rollout_batch` for the rule; refuses disagreeing or missing batch axes.
     """
-    p_ax, p_n = _batch_axes(params, lambda ls: [0] * len(ls))
+    p_ax, p_n = _batch_axes(params, lambda ls: plant_leaf_ndims(params))
     if gains_base is None:  # gains shared by the whole batch
         g_ax, g_n = None, set()
     else:

@@ -73,6 +73,7 @@ import numpy as np
 from .errors import RipjaxError
 from .io import read_table
 from .params import _RULES, FIELDS, PlantParams
+from .residual import freeze_residual, thaw_residual
 
 __all__ = ["DistributionError", "SECTIONS", "VARIABLES", "DIST_PRESETS", "Fixed", "Uniform",
            "LogUniform", "Normal", "LogNormal", "Relative", "Choice", "Grid", "MVNormal", "Joint",
@@ -581,7 +582,8 @@ class DistSpec:
             for k, v in DISTURBANCE_DEFAULTS.items():
                 out.setdefault(k, Fixed(v))
         entries = tuple(sorted(out.items(), key=lambda kv: _ORDER[kv[0]]))
-        rs = ResolvedSpec(entries=entries, base=tuple(float(v) for v in base), source=self.source)
+        rs = ResolvedSpec(entries=entries, base=tuple(float(getattr(base, f)) for f in FIELDS), source=self.source,
+                          residual=freeze_residual(base.residual))
         if rs.n_cells > MAX_GRID_CELLS:
             raise DistributionError(f"{self.source}: the grid has {rs.n_cells} cells, more than {MAX_GRID_CELLS}")
         return rs
@@ -595,6 +597,7 @@ class ResolvedSpec:
     entries: tuple[tuple[str, Any], ...]
     base: tuple[float, ...]
     source: str = "distributions"
+    residual: Any = None  # a gray-box nominal plant's residual, frozen (ripjax.residual.freeze_residual)
 
     # -- structure ---------------------------------------------------------------
     @property
@@ -642,7 +645,7 @@ class ResolvedSpec:
         return any(n.startswith("disturbance.") for n, _ in self.entries)
 
     def base_params(self) -> PlantParams:
-        return PlantParams(*self.base)
+        return PlantParams(*self.base, residual=thaw_residual(self.residual))
 
     def describe(self) -> dict:
         return {n: describe(d) for n, d in self.entries}
@@ -690,7 +693,7 @@ class ResolvedSpec:
             p["J_p"] = base.J_p * ratio("m_p") * ratio("l_p") ** 2
         if "J_a" not in given:
             p["J_a"] = base.J_a * ratio("m_a") * ratio("l_a") ** 2
-        return PlantParams(**{f: jnp.asarray(p[f], jnp.float64) for f in FIELDS})
+        return PlantParams(**{f: jnp.asarray(p[f], jnp.float64) for f in FIELDS}, residual=base.residual)
 
     def x0(self, vals: Mapping[str, Any]):
         """Initial state ``(theta, theta_dot, alpha, alpha_dot)``; ``alpha = pi + tilt`` if

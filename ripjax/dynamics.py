@@ -51,7 +51,7 @@ import jax.numpy as jnp
 from .kernels import sincos
 from .params import PlantParams
 
-__all__ = ["INPUTS", "friction_torques", "arm_spring_torque", "motor_torque", "motor_gains",
+__all__ = ["INPUTS", "residual_terms", "friction_torques", "arm_spring_torque", "motor_torque", "motor_gains",
            "mass_matrix", "accelerations", "vector_field", "kinetic_energy", "potential_energy",
            "total_energy", "pendulum_energy", "pivot_inertia", "upright_energy", "wrap_angle"]  # fmt: skip
 
@@ -209,6 +209,25 @@ def accelerations(p: PlantParams, x, tau, tau_p=0.0):
     return _accelerations_sc(p, s, c, x[..., 1], x[..., 3], tau, tau_p)
 
 
+def residual_terms(p: PlantParams, xs, u, input: str = "voltage"):
+    r"""A gray-box plant's learned accelerations (:mod:`ripjax.residual`), added last.
+
+    Args:
+      p: the plant; ``p.residual`` is not ``None`` (callers test that in Python).
+      xs: the state, a 4-tuple [rad, rad/s] of arrays of one shape.
+      u: the input: the commanded voltage [V] (its feature is the voltage the motor sees,
+        ``clip(u + V_off, -V_max, V_max)``), or with ``input="torque"`` a torque (feature 0).
+      input: ``"voltage"`` or ``"torque"``.
+
+    Returns:
+      ``(d_theta_ddot, d_alpha_ddot)`` [rad/s^2].
+    """
+    from .residual import residual_accelerations
+
+    v = jnp.clip(u + p.V_off, -p.V_max, p.V_max) if input == "voltage" else jnp.zeros_like(xs[1])
+    return residual_accelerations(p.residual, xs, v)
+
+
 def vector_field(p: PlantParams, x, u, tau_p=0.0, input: InputKind = "voltage"):
     """Time derivative of the state.
 
@@ -234,6 +253,9 @@ def vector_field(p: PlantParams, x, u, tau_p=0.0, input: InputKind = "voltage"):
     tau = tau + arm_spring_torque(p, x[..., 0])
     s, c = sincos(x[..., 2])
     theta_ddot, alpha_ddot = _accelerations_sc(p, s, c, theta_dot, alpha_dot, tau, tau_p)
+    if p.residual is not None:  # a gray-box plant (ripjax.residual)
+        d1, d2 = residual_terms(p, (x[..., 0], theta_dot, x[..., 2], alpha_dot), u, input)
+        theta_ddot, alpha_ddot = theta_ddot + d1, alpha_ddot + d2
     return jnp.stack([theta_dot, theta_ddot, alpha_dot, alpha_ddot], axis=-1)
 
 

@@ -29,7 +29,7 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-from .dynamics import _accelerations_sc, arm_spring_torque, motor_torque
+from .dynamics import _accelerations_sc, arm_spring_torque, motor_torque, residual_terms
 from .kernels import shared_flag, sincos
 from .params import PlantParams
 
@@ -80,6 +80,9 @@ def derivative(p: PlantParams, xs, tau_in, tau_p, input: str = "voltage"):
     tau = tau + arm_spring_torque(p, th)  # zero (an exact no-op) unless k_s is set
     s, c = sincos(al)
     thdd, aldd = _accelerations_sc(p, s, c, thd, ald, tau, tau_p)
+    if p.residual is not None:  # a gray-box plant: its learned accelerations, added last
+        d1, d2 = residual_terms(p, xs, tau_in, input)
+        thdd, aldd = thdd + d1, aldd + d2
     return (thd, thdd, ald, aldd)
 
 

@@ -45,6 +45,9 @@ unchanged bit for bit):
 ``delay``  input delay [s], ``0 <= delay <= one controller sample``: a new command reaches
          the motor ``delay`` seconds after its sample instant; until then the previous
          command is held (see :func:`ripjax.integrate.delayed_input`)
+``residual``  a learned residual on the accelerations (:mod:`ripjax.residual`: a small
+         MLP on the state and the voltage; ``None``, the default, is the physical model). It
+         is not one of the numeric :data:`FIELDS`; a parameter file holds it as a table
 ``k_s``, ``theta_s``  a restoring torque on the arm, ``-k_s (theta - theta_s)`` [N m/rad,
          rad]: a cable or spring that pulls the arm back to ``theta_s`` (or a position loop
          the rig's software adds outside the logged voltage). The open-loop QUBE-Servo 2
@@ -109,11 +112,14 @@ class PlantParams(NamedTuple):
     delay: Any = 0.0
     k_s: Any = 0.0
     theta_s: Any = 0.0
+    # a learned residual on the accelerations (ripjax.residual; None: the physical model)
+    residual: Any = None
 
 
-FIELDS: tuple[str, ...] = PlantParams._fields
+# The physical fields (numbers); ``residual`` (an MLP, :mod:`ripjax.residual`) is not one.
+FIELDS: tuple[str, ...] = tuple(f for f in PlantParams._fields if f != "residual")
 # Fields that may be left out of a parameter file (then they take these defaults).
-OPTIONAL: dict[str, float] = dict(PlantParams._field_defaults)
+OPTIONAL: dict[str, float] = {f: v for f, v in PlantParams._field_defaults.items() if f != "residual"}
 
 # Physical rules, one per field: (predicate on the value, text of the rule).
 _POSITIVE = (lambda v: v > 0, "must be > 0")
@@ -156,21 +162,31 @@ def validate_params(values: Mapping[str, Any], *, source: str = "parameters") ->
     """Check a mapping of field name -> number.
 
     Args:
-      values: field name -> number [SI]; the fields with defaults (:data:`OPTIONAL`) may be left out.
+      values: field name -> number [SI]; the fields with defaults (:data:`OPTIONAL`) may be left out;
+        ``residual``: a table of a learned residual (:func:`ripjax.residual.residual_from_dict`).
       source: what the values came from, the start of every error message.
 
     Returns:
-      a :class:`PlantParams` of Python floats.
+      a :class:`PlantParams` of Python floats (its ``residual`` float64 arrays, or ``None``).
 
     Raises:
       ParamsError: naming the field and the rule: a missing field, an unknown field, a value
         that is not a real number, a non-finite value, a value that breaks its physical rule
         (e.g. a negative mass) and ``l_1 > l_p``.
     """
+    residual = None
+    if "residual" in values:
+        from .residual import ResidualError, residual_from_dict
+
+        try:
+            residual = residual_from_dict(values["residual"], source=source)
+        except ResidualError as e:
+            raise ParamsError(str(e)) from None
+        values = {k: v for k, v in values.items() if k != "residual"}
     unknown = sorted(set(values) - set(FIELDS))
     if unknown:
         raise ParamsError(
-            f"{source}: unknown field {unknown[0]!r}; allowed fields: {', '.join(FIELDS)}"
+            f"{source}: unknown field {unknown[0]!r}; allowed fields: {', '.join(FIELDS)}, residual"
         )
     values = {**OPTIONAL, **values}
     missing = [f for f in FIELDS if f not in values]
@@ -196,7 +212,7 @@ def validate_params(values: Mapping[str, Any], *, source: str = "parameters") ->
             f"{source}: field 'l_1' must be <= l_p = {clean['l_p']} (the centre of mass lies on the rod), "
             f"got {clean['l_1']}"
         )
-    return PlantParams(**clean)
+    return PlantParams(**clean, residual=residual)
 
 
 def params_from_dict(values: Mapping[str, Any], *, source: str = "parameters") -> PlantParams:
@@ -218,9 +234,15 @@ def params_to_dict(p: PlantParams) -> dict[str, float]:
       p: a single (unbatched) parameter set.
 
     Returns:
-      a flat ``{field: float}`` dict [SI], in field order.
+      a flat ``{field: float}`` dict [SI], in field order; a gray-box plant's residual
+      (``p.residual`` not ``None``) follows as ``"residual"``, a table of nested lists.
     """
-    return {k: float(v) for k, v in p._asdict().items()}
+    out: dict = {k: float(getattr(p, k)) for k in FIELDS}
+    if p.residual is not None:
+        from .residual import residual_to_dict
+
+        out["residual"] = residual_to_dict(p.residual)
+    return out
 
 
 def load_params(path: str | Path) -> PlantParams:

@@ -41,7 +41,7 @@ import time
 
 import numpy as np
 
-from .params import PlantParams
+from .params import FIELDS, PlantParams
 
 __all__ = ["casadi_available", "min_time_casadi"]
 
@@ -110,7 +110,9 @@ def min_time_casadi(p: PlantParams, n: int = 60, sub: int = 4, theta_max: float 
     """
     import casadi as ca
 
-    p = PlantParams(*(float(v) for v in p))
+    if p.residual is not None:
+        raise ValueError("the CasADi cross-check models the physical plant only; this plant has a learned residual")
+    p = PlantParams(*(float(getattr(p, f)) for f in FIELDS))
     f = _vector_field(ca, p)
     m = n * sub
     opti = ca.Opti()

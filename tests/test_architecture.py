@@ -25,7 +25,7 @@ PACKAGES = ("ripjax", "tuning")
 # submodules); ``ripjax`` is the package face alone. Modules not listed are not checked.
 LAYERS = [
     ("ripjax.errors",),
-    ("ripjax.io", "ripjax.xla_flags"),
+    ("ripjax.io", "ripjax.xla_flags", "ripjax.residual"),
     ("ripjax.compile_cache", "ripjax.programs", "ripjax.params", "ripjax.kernels", "ripjax.sensors", "ripjax.data"),
     ("ripjax.dynamics", "ripjax.reference", "ripjax.distributions"),
     ("ripjax.integrate", "ripjax.linear", "ripjax.riccati", "ripjax.viz"),

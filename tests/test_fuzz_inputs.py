@@ -20,7 +20,7 @@ from ripjax.closed_loop import ConfigError, build, config_to_toml, default_confi
 from ripjax.cli._common import split_run_table
 from ripjax.controllers.feedforward import parse_input_spec
 from ripjax.distributions import DistributionError, dist_preset_text, load_dist
-from ripjax.params import ParamsError, load_params, params_to_dict
+from ripjax.params import FIELDS, ParamsError, load_params, params_to_dict
 
 pytestmark = pytest.mark.filterwarnings("ignore")
 N = 60  # examples per input kind (the last run with 100 each: 714 cases, no failure)
@@ -79,7 +79,7 @@ def test_parameter_files(tmp_path_factory, text):
     except ParamsError as e:
         assert "\n" not in str(e)
         return
-    assert all(math.isfinite(float(v)) for v in p)
+    assert all(math.isfinite(float(getattr(p, f))) for f in FIELDS) and p.residual is None
     lin = ripjax.linearize(p, "upright")  # a valid plant gives a finite model
     assert np.all(np.isfinite(lin.A)) and np.all(np.isfinite(lin.B))
 

@@ -141,12 +141,12 @@ def test_horizon_must_fit_the_controller_sample(plant, loop):
 def test_scenario_draw_is_unchanged_by_the_rig_effect_fields(plant):
     """The robust scenarios drawn before the plant got its optional fields (Coulomb, offset,
     delay) are drawn the same now: the old 17 fields, then x0, in the old order."""
-    from ripjax.params import OPTIONAL
+    from ripjax.params import FIELDS, OPTIONAL
 
     cfg = FitnessConfig(robust=8, param_spread=0.2, perturb_fields=("m_p", "b_p"), scenario_seed=3)
     plants, x0s = draw_scenarios(plant, cfg)
     rng = np.random.default_rng(np.random.SeedSequence([3, 0x5CE7]))
-    old = [f for f in plant._fields if f not in OPTIONAL]
+    old = [f for f in FIELDS if f not in OPTIONAL]
     assert len(old) == 17
     u = {f: rng.uniform(-0.2, 0.2, 8) for f in old}
     x0_expected = np.asarray(cfg.x0) + rng.uniform(-1.0, 1.0, (8, 4)) * np.asarray(cfg.x0_spread)

@@ -56,7 +56,7 @@ from ripjax.closed_loop import ClosedLoop
 from ripjax.engine import Metrics, simulate
 from ripjax.errors import RipjaxError
 from ripjax.parallel import device_map, layout
-from ripjax.params import OPTIONAL, PlantParams
+from ripjax.params import FIELDS, OPTIONAL, PlantParams
 
 from .space import SearchSpace, check_space, design_writer
 
@@ -139,9 +139,9 @@ class FitnessConfig:
             bad("cvar_beta", "must be in (0, 1]", self.cvar_beta)
         if not (math.isfinite(self.param_spread) and 0 <= self.param_spread < 1):
             bad("param_spread", "must be in [0, 1)", self.param_spread)
-        unknown = set(self.perturb_fields) - set(PlantParams._fields)
+        unknown = set(self.perturb_fields) - set(FIELDS)
         if unknown:
-            bad("perturb_fields", f"names unknown plant fields (allowed: {', '.join(PlantParams._fields)})",
+            bad("perturb_fields", f"names unknown plant fields (allowed: {', '.join(FIELDS)})",
                 sorted(unknown)[0])  # fmt: skip
         if self.dtype not in ("float64", "float32"):
             bad("dtype", "must be 'float64' or 'float32'", self.dtype)
@@ -184,7 +184,7 @@ def _dist_plants(plant: PlantParams, cfg: FitnessConfig) -> dict:
     ``scenario_seed`` (the sweep's draw), skipping rejected ones."""
     spec = _dist_spec(cfg.scenario_dist).resolve(plant)
     spec = type(spec)(entries=tuple((n, d) for n, d in spec.entries if n.startswith("plant.")),
-                      base=spec.base, source=spec.source)
+                      base=spec.base, source=spec.source, residual=spec.residual)
     m, key = cfg.robust, jax.random.key(int(cfg.scenario_seed))
     zero = np.zeros(4)
 
@@ -204,7 +204,7 @@ def _dist_plants(plant: PlantParams, cfg: FitnessConfig) -> dict:
     if idx.size < m:
         raise FitnessError(f"fitness.scenario_dist: only {idx.size} of {n} draws are valid plants (need {m})")
     idx = idx[:m]
-    return {k: np.asarray(getattr(plants, k), np.float64)[idx] for k in PlantParams._fields}
+    return {k: np.asarray(getattr(plants, k), np.float64)[idx] for k in FIELDS}
 
 
 def draw_scenarios(plant: PlantParams, cfg: FitnessConfig):
@@ -214,10 +214,10 @@ def draw_scenarios(plant: PlantParams, cfg: FitnessConfig):
     states perturbed as in the module docstring, from ``cfg.scenario_seed``.
     """
     m = cfg.robust
-    base = {k: float(v) for k, v in plant._asdict().items()}
+    base = {k: float(getattr(plant, k)) for k in FIELDS}
     x0 = np.asarray(cfg.x0, np.float64)
     if m == 1:
-        return PlantParams(**{k: np.array([v]) for k, v in base.items()}), x0[None]
+        return PlantParams(**{k: np.array([v]) for k, v in base.items()}, residual=plant.residual), x0[None]
     rng = np.random.default_rng(np.random.SeedSequence([int(cfg.scenario_seed), 0x5CE7]))
     s = cfg.param_spread
     fields = {}
@@ -232,7 +232,7 @@ def draw_scenarios(plant: PlantParams, cfg: FitnessConfig):
     draw([k for k in base if k in OPTIONAL])  # fields added later draw after x0: old draws stay
     if cfg.scenario_dist is not None:
         fields = _dist_plants(plant, cfg)
-    return PlantParams(**fields), x0s
+    return PlantParams(**fields, residual=plant.residual), x0s
 
 
 _ROLLOUTS: dict = {}

@@ -184,6 +184,18 @@ def int_at_least(what: str, low: int):
     return conv
 
 
+def int_in(what: str, lo: int, hi: int):
+    """argparse type: an integer in ``[lo, hi]``, refused with a message naming ``what``."""
+
+    def conv(s: str) -> int:
+        v = int_at_least(what, lo)(s)
+        if v > hi:
+            raise argparse.ArgumentTypeError(f"{what} must be an integer in [{lo}, {hi}], got {v}")
+        return v
+
+    return conv
+
+
 # ------------------------------------------------------------------ recordings
 
 

@@ -93,6 +93,9 @@ def run(args) -> int:
         raise CliError("--driver is for --lang c only")
     if not math.isfinite(float(p.V_max)):
         raise CliError("the plant's V_max must be finite")
+    if p.residual is not None:
+        raise CliError("the plant is a gray-box one (a learned residual, simulation only): export designs on a "
+                       "physical plant, e.g. identify's params.json rather than graybox.json")
     files = export_loop(loop, args.lang, args.out, args.name, v_max=float(p.V_max), driver=args.driver, **kw)
     print(f"exported {loop.name!r} ({args.lang}, sample time {loop.ctrl_dt:g} s): {', '.join(str(f) for f in files)}")
     return 0

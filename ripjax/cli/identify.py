@@ -5,7 +5,9 @@ fitted to (``docs/identification.md``).
 Writes ``DIR/params.json`` (the fitted plant: ``--params`` of every command),
 ``DIR/report.json``, ``DIR/report.md``, ``DIR/posterior.toml`` (the uncertainty, for
 ``ripjax sweep --dist``) and ``DIR/heldout.png`` / ``DIR/heldout.csv``; ``--rerun FILE.rrd`` records the held-out
-log against the predictions. A CSV with the header ``t,theta,alpha,voltage`` in SI units
+log against the predictions; ``--residual H`` also trains a learned residual on the fit
+and writes the gray-box plant, ``DIR/graybox.json`` (``--params`` of simulate, sweep and
+tune; not of export). A CSV with the header ``t,theta,alpha,voltage`` in SI units
 and ripjax's convention (alpha = 0 hanging) needs no other option.
 """
 
@@ -16,9 +18,10 @@ import sys
 import time
 from pathlib import Path
 
-from ._common import CliError, add_plant_args, add_recording_args, float_in, int_at_least, plant, recording_path
+from ._common import CliError, add_plant_args, add_recording_args, float_in, int_at_least, int_in, plant, recording_path
 
-OUTPUTS = ("params.json", "report.json", "report.md", "posterior.toml", "heldout.png", "heldout.csv")
+
+OUTPUTS = ("params.json", "report.json", "report.md", "posterior.toml", "heldout.png", "heldout.csv", "graybox.json")
 RIGS = ("qube2-samir", "qube1-decar")
 
 
@@ -39,6 +42,11 @@ def add_parser(subparsers):
     p.add_argument("--seed", type=int_at_least("--seed", 0), default=0, metavar="S", help="seed of the spread starts")
     p.add_argument("--horizon", type=float_in("--horizon", 0.0, 2.0, lo_open=True), default=0.1, metavar="S",
                    help="segment length [s] (default 0.1)")
+    p.add_argument("--residual", type=int_in("--residual", 1, 256), default=None, metavar="H",
+                   help="also train a learned residual (an MLP of H hidden units) on the fit: the gray-box plant, "
+                        "DIR/graybox.json (simulate/sweep/tune; not exportable); docs/identification.md")
+    p.add_argument("--residual-steps", type=int_at_least("--residual-steps", 1), default=1500, metavar="N",
+                   help="Adam steps of the residual's training (default 1500)")
     g = p.add_argument_group("log conventions (see docs/identification_data.md)")
     g.add_argument("--rig", choices=RIGS, default=None, help="read the shared real-rig sets with their own mapping")
     g.add_argument("--columns", default=None, metavar="NAME=COL,...", help="map t, theta, alpha, voltage to columns")
@@ -135,8 +143,22 @@ def run(args) -> int:
     ident = identify(train, start, fields=args.fit, bounds=args.bounds, heldout=held,
                      cfg=FitConfig(horizon=args.horizon), starts=args.starts, seed=args.seed)
     rep = report_dict(ident, command="ripjax " + " ".join(sys.argv[1:]) if sys.argv else "")
+    gray = None
+    if args.residual is not None:
+        from ..identify.graybox import ResidualConfig, fit_residual
+        from ..identify.report import graybox_dict
+        from ..identify.validate import prediction_errors, summarize_errors
+
+        rcfg = ResidualConfig(hidden=args.residual, steps=args.residual_steps, seed=args.seed)
+        rf = fit_residual(train, ident.params, rcfg,
+                          progress=lambda i, c, v: print(f"  residual step {i}: cost {c:.4g}, validation {v:.4g}", flush=True))
+        gray = rf.params
+        errs = summarize_errors(prediction_errors(gray, held or train, ident.fit.ts, n_sub=ident.fit.n_sub))
+        rep["graybox"] = graybox_dict(rf, errs, rcfg)
     rep["seconds_total"] = time.perf_counter() - t_start
     _write_atomic(out / "params.json", json.dumps(params_to_dict(ident.params), indent=1) + "\n")
+    if gray is not None:
+        _write_atomic(out / "graybox.json", json.dumps(params_to_dict(gray), indent=1) + "\n")
     _write_atomic(out / "posterior.toml", posterior_toml(ident.fit))
     _write_atomic(out / "report.json", json.dumps(rep, indent=1) + "\n")
     _write_atomic(out / "report.md", report_markdown(rep))
@@ -173,4 +195,13 @@ def _print_summary(rep: dict, out: Path) -> None:
         print(f"  {h:>7s}: theta {es[h]['theta']['median']*1e3:7.2f} -> {ef[h]['theta']['median']*1e3:7.2f}"
               f"   alpha {es[h]['alpha']['median']*1e3:7.2f} -> {ef[h]['alpha']['median']*1e3:7.2f}")
     print(f"{'converged' if f['converged'] else 'NOT converged'}: {f['stopped']}")
-    print(f"wrote {out}/params.json, report.json, report.md, posterior.toml, heldout.png, heldout.csv")
+    g = rep.get("graybox")
+    if g:
+        eg = g["errors"]
+        print(f"gray-box (a residual of {g['hidden']} units, {'kept at step %d' % g['best_step'] if g['kept'] else 'none kept'}),"
+              " median [mrad] fit -> gray-box:")
+        for h in eg:
+            print(f"  {h:>7s}: theta {ef[h]['theta']['median']*1e3:7.2f} -> {eg[h]['theta']['median']*1e3:7.2f}"
+                  f"   alpha {ef[h]['alpha']['median']*1e3:7.2f} -> {eg[h]['alpha']['median']*1e3:7.2f}")
+    print(f"wrote {out}/params.json, report.json, report.md, posterior.toml, heldout.png, heldout.csv"
+          + (", graybox.json" if g else ""))

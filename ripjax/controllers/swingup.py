@@ -62,7 +62,7 @@ import jax.numpy as jnp
 
 from ..dynamics import motor_gains, pendulum_energy, pivot_inertia, upright_energy, wrap_angle
 from ..kernels import sincos
-from ..params import PlantParams
+from ..params import FIELDS, PlantParams
 from .base import Controller, no_state
 
 __all__ = [
@@ -141,8 +141,9 @@ def energy_gains(model: PlantParams, *, mu=None, a_max=None, e_ref=None, k_c=0.0
 
 
 def nominal_model(model: PlantParams) -> PlantParams:
-    """``model`` as the float64 ``PlantParams`` pytree that the controllers' gains carry."""
-    return PlantParams(*(jnp.asarray(v, dtype=jnp.float64) for v in model))
+    """``model`` as the float64 ``PlantParams`` pytree that the controllers' gains carry: its
+    physical fields (a gray-box plant's learned residual is the simulation's, not the design's)."""
+    return PlantParams(*(jnp.asarray(getattr(model, f), dtype=jnp.float64) for f in FIELDS))
 
 
 def arm_acceleration_to_voltage(p: PlantParams, x, a):

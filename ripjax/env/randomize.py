@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from ..distributions import DIST_PRESETS, DistSpec, ResolvedSpec, dist_preset, load_dist
-from ..params import PlantParams
+from ..params import FIELDS, PlantParams
 from ..sensors import Sensor
 from .core import EnvParams
 
@@ -55,7 +55,8 @@ def sample_one(key, index, spec: ResolvedSpec, base: EnvParams):
     x0 = jnp.zeros(4)
     ok, _ = spec.check(plant, x0, vals, sens_vals)
     nominal = spec.base_params()
-    plant = PlantParams(*[jnp.where(ok, v, b).astype(dtype) for v, b in zip(plant, nominal)])
+    plant = PlantParams(*[jnp.where(ok, getattr(plant, f), getattr(nominal, f)).astype(dtype) for f in FIELDS],
+                        residual=plant.residual)
     ns = jnp.where(ok, jnp.stack([jnp.asarray(nt, dtype), jnp.asarray(na, dtype)]), base.sensor.noise_std)
     cpr = jnp.where(ok, jnp.asarray(cpr, dtype), base.sensor.counts_per_rev)
     return EnvParams(plant=plant, sensor=Sensor(noise_std=ns.astype(dtype), counts_per_rev=cpr.astype(dtype))), ok

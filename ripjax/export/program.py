@@ -23,7 +23,7 @@ import numpy as np
 from ..closed_loop import LOOP_BUILDERS, ClosedLoop, parse_name
 from ..dynamics import motor_gains, pivot_inertia, upright_energy
 from ..errors import RipjaxError
-from ..params import PlantParams
+from ..params import FIELDS, PlantParams
 
 __all__ = ["Program", "ExportError", "build_program", "PROGRAM_BUILDERS", "velocity_estimate"]
 
@@ -188,7 +188,7 @@ def _energy_terms(prog, p, model, x):
 
 def _energy(prog: Program, g, x, p: str) -> str:
     l_ = p.lower()
-    m = PlantParams(*(float(v) for v in g.model))
+    m = PlantParams(*(float(v) for v in g.model[: len(FIELDS)]))
     k_u, k_th = motor_gains(m)
     _consts(prog, p, g)
     prog.const(f"{p}KMC", m.m_p * m.l_a * m.l_1)  # k = m_p l_a l_1

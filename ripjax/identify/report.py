@@ -120,7 +120,29 @@ def report_markdown(rep: dict) -> str:
     for h in ef:
         lines.append(" | ".join([f"| {h}"] + [f"{es[h][c][q]*1e3:.1f} → {ef[h][c][q]*1e3:.1f}"
                                               for c in ("theta", "alpha") for q in ("median", "p90")]) + " |")
+    g = rep.get("graybox")
+    if g:
+        lines += ["", f"Gray-box (`--residual {g['hidden']}`, `graybox.json`; simulation only): a learned residual on "
+                  f"the fit above, trained on {len(g['train'])} log(s), early-stopped on {len(g['validation'])} "
+                  + ("(kept: step {0} of {1})".format(g["best_step"], g["steps"]) if g["kept"]
+                     else "(none kept: the physics alone was best on the validation logs)")
+                  + f", {g['seconds']:.1f} s. Prediction errors [mrad], fit → gray-box:", "",
+                  "| horizon | θ median | θ p90 | α median | α p90 |", "|---|---|---|---|---|"]
+        eg = g["errors"]
+        for h in eg:
+            lines.append(" | ".join([f"| {h}"] + [f"{ef[h][c][q]*1e3:.1f} → {eg[h][c][q]*1e3:.1f}"
+                                                  for c in ("theta", "alpha") for q in ("median", "p90")]) + " |")
     return "\n".join(lines) + "\n"
+
+
+def graybox_dict(rf, errors: dict, cfg) -> dict:
+    """The report's ``graybox`` entry: what :func:`ripjax.identify.graybox.fit_residual` did
+    (``rf``), the gray-box plant's k-step ``errors`` (:func:`summarize_errors` form), ``cfg``."""
+    return {"hidden": int(cfg.hidden), "steps": int(cfg.steps), "seed": int(cfg.seed), "kept": rf.residual is not None,
+            "best_step": int(rf.best_step), "validation_cost_physics": rf.validation_cost_physics,
+            "validation_cost": rf.validation_cost, "sigma": list(rf.sigma), "train": list(rf.train),
+            "validation": list(rf.validation), "seconds": rf.seconds, "errors": errors,
+            "history": [list(h) for h in rf.history]}
 
 
 def prediction_windows(params, log, ts: float, *, horizon: float = 0.1, span: float = 2.0, start: float | None = None):

@@ -19,7 +19,7 @@ import numpy as np
 
 from ..closed_loop import ClosedLoop
 from ..distributions import DistSpec
-from ..params import PlantParams
+from ..params import FIELDS, PlantParams
 from .. import programs
 from ..parallel import DeviceMap, device_map
 from .runner import ALIGN, _one_sample, _setup
@@ -77,11 +77,20 @@ def replay_samples(
             "index": i,
             "values": {k: float(v[j]) for k, v in vals.items()},
             "accepted": bool(ok[j]),
-            "plant": PlantParams(*(float(v[j]) for v in plant)),
+            "plant": PlantParams(*(float(getattr(plant, f)[j]) for f in FIELDS), residual=_lane(plant.residual, j)),
             "cfg": cfg,
             "result": jax.tree_util.tree_map(lambda v, j=j: v[j], res),
         })  # fmt: skip
     return out
+
+
+def _lane(residual, j: int):
+    """Rollout ``j``'s residual of a replayed batch (its leaves batched or shared)."""
+    if residual is None:
+        return None
+    from ..residual import Residual, residual_base_ndims
+
+    return Residual(*(np.asarray(a)[j] if np.ndim(a) > nd else np.asarray(a) for a, nd in zip(residual, residual_base_ndims())))
 
 
 def _replay_map(closed_loop, model, dist, seed, duration, dt, dtype, save_every):
@@ -152,7 +161,7 @@ def save_best_median_worst(
         rep = {**rep, "trajectory": traj, "row": picks[role]}
         if out_dir is not None:
             m = {k: np.asarray(v).item() for k, v in rep["result"].metrics._asdict().items()}
-            params = {f: v for f, v in zip(PlantParams._fields, rep["plant"])}
+            params = {f: v for f, v in zip(FIELDS, rep["plant"])}
             save_npz(out_dir / f"{role}.npz", traj, metrics=m, role=role, index=rep["index"], controller=closed_loop.name,
                      values=json.dumps(rep["values"]), params=json.dumps(params))  # fmt: skip
         res[role] = rep

@@ -41,7 +41,7 @@ from ..closed_loop import ClosedLoop, parse_name
 from ..distributions import Choice, DistSpec, ResolvedSpec, Uniform
 from ..batch import cast_floats
 from ..parallel import DeviceMap, device_mesh, plan
-from ..params import PlantParams
+from ..params import FIELDS, PlantParams
 from ..engine import Metrics, simulate
 from ..sensors import Sensor
 from .summary import OnlineSummary, jsonable
@@ -100,7 +100,8 @@ def _sample_setup(spec: ResolvedSpec, dtype, with_sensor: bool):
             )
         ok, code = spec.check(plant, x0, vals, sens_vals if spec.has_sensor else None)
         # a rejected sample is not simulated: the nominal plant stands in, its metrics are dropped
-        plant_sim = PlantParams(*[jnp.where(ok, v, b) for v, b in zip(plant, base)])
+        plant_sim = PlantParams(*[jnp.where(ok, getattr(plant, f), getattr(base, f)) for f in FIELDS],
+                                residual=plant.residual)  # a gray-box plant's residual is the nominal's
         x0_sim = jnp.where(ok, x0, 0.0).astype(dtype)
         sensor = None
         if with_sensor:
@@ -361,7 +362,7 @@ def run_sweep(
         "dt_s": dt,
         "ctrl_dt_s": closed_loop.ctrl_dt,
         "dtype": dtype,
-        "nominal_plant": {f: float(v) for f, v in zip(PlantParams._fields, spec.base)},
+        "nominal_plant": {f: float(v) for f, v in zip(FIELDS, spec.base)},
         "distributions": spec.describe(),
         "derived": list(spec.derived),
         "grid_cells": spec.n_cells,
