@@ -58,6 +58,7 @@ ELSEWHERE = {
     "identify_synthetic": "tests/test_identify.py (6 seeds recomputed, seed 0 against the committed JSON)",
     "identify_ladder": "tests/test_identify.py (quick mode; the committed selection is DEFAULT_FIT)",
     "identify_multistart": "tests/test_identify.py (quick mode; the committed best converged)",
+    "identify_graybox": "tests/test_identify_graybox.py (quick mode; the committed plant file and markdown are the JSON's)",
     "identify_units": "tests/test_identify.py (quick mode; the committed fits converged, the qube2-units preset is theirs)",
     "tune_lqr_robust": "tests/test_tune_lqr_robust.py",
     "bench_env": "tests/test_env_experiments.py",

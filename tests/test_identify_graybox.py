@@ -122,3 +122,52 @@ def test_refusals_name_the_setting(csvs):
         fit_residual(logs, START, cfg._replace(validation=1.0))
     with pytest.raises(IdentifyError, match="residual steps must be an integer"):
         fit_residual(logs, START, cfg._replace(steps=-1))
+
+
+# ------------------------------------------------------------------ on the real open-loop logs
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+
+
+def _experiment():
+    import sys
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import identify_graybox
+
+    return identify_graybox
+
+
+@pytest.mark.slow
+def test_graybox_experiment_quick_mode_runs():
+    from ripjax.data import shared_realdata_dir
+
+    d = shared_realdata_dir()
+    if d is None or not (d / "qube2_prbs_proffit_train").is_dir():
+        pytest.skip("../shared/realdata/qube2_prbs_proffit_train is not here")
+    ex = _experiment()
+    r = ex.run(d, quick=True)
+    assert [m["base"] for m in r["models"]] == [b for b, _ in ex.BASES]
+    for m in r["models"]:
+        assert np.isfinite(m["physics"]["score"]) and np.isfinite(m["graybox"]["score"])
+        assert m["validation_cost"] <= m["validation_cost_physics"]  # early stopping keeps the best, physics included
+    assert "| physical fit |" in ex.table(r)
+
+
+def test_graybox_committed_results_are_the_plant_file_and_the_markdown():
+    """docs/results/identify_graybox.json: trained on 0-79 (early stopping on 72-79), scored
+    on 80-99; its markdown is what the script writes from it; the committed gray-box plant is
+    the selected physical fit with the JSON's residual, and predicts as reported."""
+    ex = _experiment()
+    r = json.loads((ROOT / "docs/results/identify_graybox.json").read_text())
+    assert not r["quick"] and len(r["train"]) == 80 and len(r["heldout"]) == 20 and not set(r["train"]) & set(r["heldout"])
+    sel = [m for m in r["models"] if m["base"] == "selected"][0]
+    assert sel["validation"] == r["train"][72:] and sel["train"] == r["train"][:72]
+    assert (ROOT / "docs/results/identify_graybox.md").read_text() == ex.table(r)
+    p = ripjax.load_params(ROOT / "docs/results/identify_qube2_openloop_graybox.json")
+    assert p._replace(residual=None) == ex.ladder_fit(sel["rung"])
+    if sel["kept"]:
+        np.testing.assert_array_equal(np.asarray(p.residual.W1), np.asarray(sel["residual"]["W1"]))
+    # the gray-box does not win by hiding the ladder's spring: on the selected fit (which has
+    # the spring) its arm acceleration does not follow theta; on the viscous fit it does
+    vis = [m for m in r["models"] if m["base"] == "viscous"][0]
+    assert abs(sel["learned"]["arm"]["theta"]) < 0.3 < abs(vis["learned"]["arm"]["theta"])

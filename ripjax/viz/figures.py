@@ -25,6 +25,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from ..dynamics import upright_energy
+from ..params import FIELDS
 from . import heteroclinic_orbit, signals
 
 __all__ = [
@@ -234,7 +235,7 @@ def phase_portrait(
     for label in data:
         pl = _plant(params, label)
         if pl is not None:
-            plants.setdefault(tuple(float(v) for v in pl), (label, pl))
+            plants.setdefault(tuple(float(getattr(pl, f)) for f in FIELDS), (label, pl))
     orbit = {}
     for i, (_, (label, pl)) in enumerate(plants.items()):
         two_w0 = heteroclinic_orbit(pl, n=3)[1][1]  # 2 omega_0, the orbit's speed at the bottom
