@@ -35,7 +35,8 @@ import numpy as np
 from .errors import RipjaxError
 
 __all__ = ["Residual", "ResidualError", "FEATURE_SCALE", "ACCEL_SCALE", "init_residual", "residual_accelerations",
-           "residual_from_dict", "residual_to_dict", "residual_base_ndims", "freeze_residual", "thaw_residual"]  # fmt: skip
+           "residual_from_dict", "residual_to_dict", "residual_base_ndims", "tile_residual", "freeze_residual",
+           "thaw_residual"]  # fmt: skip
 
 # features (theta [rad], theta_dot [rad/s], sin alpha, cos alpha, alpha_dot [rad/s], V [V])
 FEATURE_SCALE = (0.5, 10.0, 1.0, 1.0, 20.0, 5.0)
@@ -178,6 +179,22 @@ def residual_to_dict(r: Residual) -> dict[str, list]:
       ``{field: nested list}`` in field order.
     """
     return {k: np.asarray(v, np.float64).tolist() for k, v in r._asdict().items()}
+
+
+def tile_residual(r: Residual | None, n: int) -> Residual | None:
+    """``r`` repeated along a new leading axis of ``n`` (a batch of plants that share it,
+    for runners that split every leaf of a batch; ``None`` stays ``None``).
+
+    Args:
+      r: one (unbatched) residual or ``None``.
+      n: the batch size.
+
+    Returns:
+      a :class:`Residual` whose leaves have the shape ``(n, ...)``, or ``None``.
+    """
+    if r is None:
+        return None
+    return Residual(*(np.repeat(np.asarray(a)[None], n, axis=0) for a in r))
 
 
 def freeze_residual(r: Residual | None):

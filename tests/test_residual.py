@@ -119,3 +119,21 @@ def test_a_sweep_over_a_gray_box_nominal_plant_carries_the_residual():
     phys = run_sweep(loop, P, dist, **kw)
     assert gray["accepted"] == phys["accepted"] == 8
     assert gray["quantiles"]["completed"]["iae_theta"] != phys["quantiles"]["completed"]["iae_theta"]
+
+
+@pytest.mark.slow
+def test_tuning_on_a_gray_box_plant_sees_the_residual():
+    from ripjax.closed_loop import build
+    from tuning.fitness import FitnessConfig, Problem, draw_scenarios
+    from tuning.space import space_preset
+
+    plant = ripjax.preset("rotpen")
+    loop = build("pd+lqr", plant, preset_name="rotpen")
+    gray = plant._replace(residual=_live())
+    cfg = FitnessConfig(duration=0.5)
+    z = np.array([[0.2, 0.4, 0.6, 0.8]])
+    f_gray = np.asarray(Problem(loop, space_preset("thesis"), gray, cfg, preset_name="rotpen").fitness(z))
+    f_phys = np.asarray(Problem(loop, space_preset("thesis"), plant, cfg, preset_name="rotpen").fitness(z))
+    assert np.all(np.isfinite(f_gray)) and not np.array_equal(f_gray, f_phys)
+    plants, _ = draw_scenarios(gray, FitnessConfig(robust=4, param_spread=0.1, perturb_fields=("m_p",)))
+    assert plants.residual is not None and plants.m_p.shape == (4,)

@@ -57,6 +57,7 @@ from ripjax.engine import Metrics, simulate
 from ripjax.errors import RipjaxError
 from ripjax.parallel import device_map, layout
 from ripjax.params import FIELDS, OPTIONAL, PlantParams
+from ripjax.residual import tile_residual
 
 from .space import SearchSpace, check_space, design_writer
 
@@ -217,7 +218,8 @@ def draw_scenarios(plant: PlantParams, cfg: FitnessConfig):
     base = {k: float(getattr(plant, k)) for k in FIELDS}
     x0 = np.asarray(cfg.x0, np.float64)
     if m == 1:
-        return PlantParams(**{k: np.array([v]) for k, v in base.items()}, residual=plant.residual), x0[None]
+        one = PlantParams(**{k: np.array([v]) for k, v in base.items()}, residual=tile_residual(plant.residual, 1))
+        return one, x0[None]
     rng = np.random.default_rng(np.random.SeedSequence([int(cfg.scenario_seed), 0x5CE7]))
     s = cfg.param_spread
     fields = {}
@@ -232,7 +234,7 @@ def draw_scenarios(plant: PlantParams, cfg: FitnessConfig):
     draw([k for k in base if k in OPTIONAL])  # fields added later draw after x0: old draws stay
     if cfg.scenario_dist is not None:
         fields = _dist_plants(plant, cfg)
-    return PlantParams(**fields, residual=plant.residual), x0s
+    return PlantParams(**fields, residual=tile_residual(plant.residual, m)), x0s  # every leaf batched
 
 
 _ROLLOUTS: dict = {}
