@@ -89,7 +89,11 @@ OWN = ("delay", "k_s")
 UNITS = ("openloop", "swingup")
 DIST_FIELDS = tuple(f for f in DEFAULT_FIT if f != "delay")
 PRESET_FIELDS = DEFAULT_FIT[:4] + ("c_a",) + DEFAULT_FIT[4:]
-WEIGHTS = (1.5, 1.75, 2.0)  # the swing-up unit's weight in the preset fit (the open-loop unit's: 1)
+# the swing-up unit's weight in the preset fit (the open-loop unit's: 1). 1.5 was in the scan
+# until 2026-12-24: its fit did not converge in 800 iterations (and its worse score, 1.05 on
+# the swing-up unit, was above 1.75's 0.95, so it could not have been chosen); a committed fit
+# must converge, so it is out (the other entries are unchanged: each weight's fit is its own)
+WEIGHTS = (1.75, 2.0)
 PRESET_CFG = FitConfig(max_iter=200)  # the weighted fits need more iterations per round than the default 60
 # the engine simulates an input delay of at most one controller sample (2 ms on qube2)
 DELAY_RANGE = (0.0, 2e-3)
