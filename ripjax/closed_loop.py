@@ -1,7 +1,9 @@
 """Closed loops by name, configured from one TOML table per component.
 
 Names: a stabilizer (``lqr``, ``lqg``, ``l1-lqg``), a swing-up (``energy``, ``pd``, ``ebpd``),
-``SWINGUP+STABILIZER`` (e.g. ``ebpd+l1-lqg``) for the switching supervisor, or ``policy``: a
+``SWINGUP+STABILIZER`` (e.g. ``ebpd+l1-lqg``) for the switching supervisor, ``mpc``: model
+predictive control (:mod:`ripjax.controllers.mpc`), which swings up and balances in one law,
+or ``policy``: a
 policy trained on :mod:`ripjax.env` (its ``.npz`` file in ``[policy] file``), which swings
 up and balances by itself (it starts hanging where a start state is not given).
 
@@ -21,6 +23,12 @@ table            keys
 ``[pd]``         ``kp_theta`` [V/rad], ``kd_theta`` [V s/rad], ``kp_alpha``, ``kd_alpha`` [s]
 ``[ebpd]``       as ``[pd]`` plus ``e_ref`` [J]
 ``[supervisor]`` ``alpha_switch``, ``alpha_release`` [rad], ``energy_frac``
+``[mpc]``        ``horizon`` (samples), ``iterations`` (iLQR per sample), ``substeps`` (RK4 per
+                 sample) -- integers, static; weights ``w_theta``, ``w_theta_dot``,
+                 ``w_alpha``, ``w_alpha_dot``, ``w_energy``, ``r``, ``w_terminal``;
+                 ``u_seed`` [V], ``vel_cutoff_hz`` [Hz], ``v_max`` [V] (the constraint);
+                 ``model``: the MPC's own plant model, a preset name (``""``: the nominal
+                 model given alongside), apart from the simulated plant
 ``[sensor]``     ``noise_std`` (2, [rad]), ``counts_per_rev`` (0: no quantization)
 ``[policy]``     ``file``: a policy written by ``ripjax.env.policy.save_policy`` (a path,
                  relative to the working directory); its sample time is the file's
@@ -46,6 +54,7 @@ import numpy as np
 from .controllers.base import Controller
 from .controllers.l1 import THESIS_L1, l1_design, l1_gains, l1_lqg_controller
 from .controllers.lqg import THESIS_Q, lqg_controller, lqg_gains, lqr_controller, lqr_design, lqr_gains
+from .controllers.mpc import MPC_DEFAULTS, mpc_controller, mpc_gains
 from .controllers.supervisor import supervisor, supervisor_gains
 from .controllers.swingup import (
     THESIS_PD,
@@ -61,12 +70,13 @@ from .dynamics import upright_energy
 from .engine import RolloutConfig
 from .errors import RipjaxError
 from .io import read_table
-from .params import PlantParams
+from .params import PRESETS, PlantParams, preset
 from .sensors import Sensor
 
 __all__ = [
     "STABILIZERS",
     "SWINGUPS",
+    "PLANNERS",
     "ClosedLoop",
     "ConfigError",
     "build",
@@ -79,10 +89,13 @@ __all__ = [
 
 STABILIZERS = ("lqr", "lqg", "l1-lqg")
 SWINGUPS = ("energy", "pd", "ebpd")
+# Loops that swing up and balance in one law (both roles, as a learned policy), built here.
+PLANNERS = ("mpc",)
 # Closed loops built by a higher layer, looked up by name at build time ("module:function",
 # imported only then, so that this module does not depend on it):
 # ``function(model, cfg, source) -> (controller, gains, ctrl_dt)``.
 LOOP_BUILDERS = {"policy": "ripjax.env.policy:policy_from_config"}
+MPC_CTRL_DT = 0.01  # the MPC's default sample time [s]
 
 
 class ConfigError(RipjaxError):
@@ -113,7 +126,7 @@ class ClosedLoop(NamedTuple):
 
 def parse_name(name: str) -> tuple[str | None, str | None]:
     """``(swingup, stabilizer)`` of a closed-loop name; either may be None."""
-    if name in LOOP_BUILDERS:  # a learned policy swings up and balances: both roles
+    if name in LOOP_BUILDERS or name in PLANNERS:  # a learned policy, an MPC: both roles
         return name, name
     parts = name.split("+")
     if len(parts) == 1:
@@ -126,12 +139,12 @@ def parse_name(name: str) -> tuple[str | None, str | None]:
         return parts[0], parts[1]
     raise ConfigError(
         f"unknown controller {name!r}: use a stabilizer ({', '.join(STABILIZERS)}), a swing-up "
-        f"({', '.join(SWINGUPS)}), SWINGUP+STABILIZER, e.g. ebpd+l1-lqg, or a trained {', '.join(LOOP_BUILDERS)}"
+        f"({', '.join(SWINGUPS)}), SWINGUP+STABILIZER, e.g. ebpd+l1-lqg, {', '.join(PLANNERS)}, or a trained {', '.join(LOOP_BUILDERS)}"
     )
 
 
 def _tables_for(name: str) -> list[str]:
-    if name in LOOP_BUILDERS:
+    if name in LOOP_BUILDERS or name in PLANNERS:
         return ["timing", name, "sensor"]
     sw, st = parse_name(name)
     t = ["timing"]
@@ -158,7 +171,8 @@ def default_config(model: PlantParams, name: str, preset_name: str | None = None
     published balance gain; ``rotpen``: ``R = 1``). Energy swing-up: ``a_max`` half the
     stall acceleration, ``mu E_up = 10 a_max``, arm centring ``k_c = 0.3 a_max`` [1/s^2],
     ``k_cd = 0.1 a_max`` [1/s] (without it the arm wanders a full turn and the catch
-    saturates the motor). PD gains: the thesis's reported values.
+    saturates the motor). PD gains: the thesis's reported values. MPC: a 10 ms sample,
+    :data:`ripjax.controllers.mpc.MPC_DEFAULTS`, the voltage constraint the model's ``V_max``.
     """
     if preset_name == "thesis":
         q, r = list(np.diag(THESIS_Q)), 0.01
@@ -178,7 +192,10 @@ def default_config(model: PlantParams, name: str, preset_name: str | None = None
         "supervisor": {"alpha_switch": math.pi / 6, "alpha_release": math.pi / 4, "energy_frac": 0.5},
         "sensor": {"noise_std": [0.0, 0.0], "counts_per_rev": 0.0},
         "policy": {"file": ""},
+        "mpc": {**MPC_DEFAULTS, "v_max": float(model.V_max), "model": ""},
     }
+    if name in PLANNERS:
+        full["timing"]["ctrl_dt"] = MPC_CTRL_DT
     if preset_name == "qube2":
         full["energy"].update(mu=3.0 * a_max / e_up, e_ref=1.03 * e_up)
         full["supervisor"].update(alpha_switch=math.radians(35.0), alpha_release=math.radians(50.0))
@@ -189,9 +206,13 @@ def default_config(model: PlantParams, name: str, preset_name: str | None = None
 
 _VECTORS = {("lqr", "Q"): 4, ("kalman", "Vd"): 4, ("kalman", "Vn"): 2, ("l1", "Q"): 4, ("sensor", "noise_std"): 2}
 _BOOLS = {("lqr", "discrete")}
-_STRINGS = {("l1", "law"): ("gradient", "pwc")}
+_STRINGS = {("l1", "law"): ("gradient", "pwc"), ("mpc", "model"): ("", *PRESETS)}
+# integer settings: (low, high), both allowed
+_INTS = {("mpc", "horizon"): (2, 400), ("mpc", "iterations"): (1, 20), ("mpc", "substeps"): (1, 20)}
+_ANY_SIGN = {("energy", "mu"), ("mpc", "u_seed")}
 _PATHS = {("policy", "file")}
-_NONNEG = {("energy", "k_c"), ("energy", "k_cd"), ("sensor", "counts_per_rev"), ("energy", "e_ref"), ("ebpd", "e_ref")}
+_NONNEG = {("energy", "k_c"), ("energy", "k_cd"), ("sensor", "counts_per_rev"), ("energy", "e_ref"), ("ebpd", "e_ref"),
+           *(("mpc", k) for k in ("w_theta", "w_theta_dot", "w_alpha", "w_alpha_dot", "w_energy", "w_terminal"))}
 
 
 def merge_config(base: dict, override: dict, *, source: str = "config") -> dict:
@@ -227,6 +248,11 @@ def _check_value(where: str, tk: tuple[str, str], v):
         if v not in _STRINGS[tk]:
             raise ConfigError(f"{where} must be one of {', '.join(_STRINGS[tk])}, got {v!r}")
         return v
+    if tk in _INTS:
+        lo, hi = _INTS[tk]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or v != int(v) or not lo <= v <= hi:
+            raise ConfigError(f"{where} must be an integer in [{lo}, {hi}], got {v!r}")
+        return int(v)
     if tk in _VECTORS:
         n = _VECTORS[tk]
         if not isinstance(v, list) or len(v) != n:
@@ -239,7 +265,7 @@ def _check_value(where: str, tk: tuple[str, str], v):
     if tk in _NONNEG:
         if x < 0:
             raise ConfigError(f"{where} must be >= 0, got {x}")
-    elif x <= 0 and tk != ("energy", "mu"):
+    elif x <= 0 and tk not in _ANY_SIGN:
         raise ConfigError(f"{where} must be > 0, got {x}")
     return x
 
@@ -267,6 +293,8 @@ def config_to_toml(config: dict) -> str:
             return f'"{v}"'
         if isinstance(v, list):
             return "[" + ", ".join(fmt(x) for x in v) + "]"
+        if isinstance(v, int):
+            return str(v)
         return repr(float(v))
 
     lines = []
@@ -335,6 +363,9 @@ def build(name: str, model: PlantParams, config: dict | None = None, *, preset_n
                               f"{ts_own} s (leave timing.ctrl_dt out)")  # fmt: skip
         cfg["timing"]["ctrl_dt"] = ts = ts_own
         return ClosedLoop(name=name, controller=ctrl, gains=g, ctrl_dt=ts, sensor=_sensor(cfg), config=cfg)
+    if name in PLANNERS:
+        return ClosedLoop(name=name, controller=_mpc_controller(cfg), gains=_mpc_gains(model, cfg, ts), ctrl_dt=ts,
+                          sensor=_sensor(cfg), config=cfg)  # fmt: skip
     sw, st = parse_name(name)
     if st is not None:
         c_st, g_st = _stabilizer(st, model, cfg, ts)
@@ -353,6 +384,26 @@ def build(name: str, model: PlantParams, config: dict | None = None, *, preset_n
     else:
         ctrl, g = c_sw, g_sw
     return ClosedLoop(name=name, controller=ctrl, gains=g, ctrl_dt=ts, sensor=_sensor(cfg), config=cfg)
+
+
+_MPC_STATIC = ("horizon", "iterations", "substeps")
+
+
+def _mpc_controller(cfg: dict) -> Controller:
+    return mpc_controller(*(int(cfg["mpc"][k]) for k in _MPC_STATIC))
+
+
+def _mpc_gains(model: PlantParams, cfg: dict, ts: float):
+    """The MPC's gains: its model is ``[mpc] model`` (a preset) where given, else ``model``."""
+    m = dict(cfg["mpc"])
+    name = m.pop("model")
+    own = preset(name) if name else model
+    for k in _MPC_STATIC:
+        m.pop(k)
+    try:
+        return mpc_gains(own, ts, v_max=m.pop("v_max"), **m)
+    except ValueError as e:
+        raise ConfigError(f"[mpc]: {e}") from None
 
 
 def _sensor(cfg: dict) -> Sensor | None:

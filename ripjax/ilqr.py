@@ -157,7 +157,7 @@ def _forward(f, x0, X, U, k, K, a, u_lo, u_hi):
 
 
 def ilqr(f: Callable, running: Callable, terminal: Callable, x0, U0, u_lo, u_hi, iterations: int,
-         mu: float = 1e-6):  # fmt: skip
+         mu: float = 1e-6, linearize: Callable | None = None):  # fmt: skip
     """Box-constrained iLQR (module docstring): ``iterations`` iterations from the inputs ``U0``.
 
     Args:
@@ -170,6 +170,9 @@ def ilqr(f: Callable, running: Callable, terminal: Callable, x0, U0, u_lo, u_hi,
       u_hi: the upper input bound (a scalar), ``> u_lo``.
       iterations: the number of iterations (a Python int, >= 1: the trip count is fixed).
       mu: the regularization added to :math:`Q_{uu}` (in the unit of the cost per input squared).
+      linearize: ``linearize(X, U) -> (A (N, n, n), B (N, n))``, the model's Jacobians along
+        ``X`` (N, n), ``U`` (N,); ``None``: ``jax.jacfwd`` of ``f`` (a model with a cheaper exact
+        form passes it: :func:`ripjax.controllers.mpc.rk4_jacobians`).
 
     Returns:
       an :class:`IlqrResult`; every input within ``[u_lo, u_hi]``, the cost not above that of
@@ -177,7 +180,7 @@ def ilqr(f: Callable, running: Callable, terminal: Callable, x0, U0, u_lo, u_hi,
     """
     dtype = jnp.result_type(x0)
     steps = jnp.asarray(ILQR_STEPS, dtype)
-    jac_f = jax.vmap(jax.jacfwd(f, argnums=(0, 1)))
+    jac_f = jax.vmap(jax.jacfwd(f, argnums=(0, 1))) if linearize is None else linearize
     jac_r = jax.vmap(jax.jacfwd(running, argnums=(0, 1)))
     jac_t = jax.jacfwd(terminal)
     U = jnp.clip(U0, u_lo, u_hi)

@@ -26,13 +26,15 @@ import pytest
 
 import ripjax
 from ripjax.batch import cast_floats
-from ripjax.closed_loop import LOOP_BUILDERS, STABILIZERS, SWINGUPS, build, parse_name
+from ripjax.closed_loop import LOOP_BUILDERS, PLANNERS, STABILIZERS, SWINGUPS, build, parse_name
 from ripjax.controllers.base import Controller, Observation
 from ripjax.export.rig import rig_loop
 
 ROOT = Path(__file__).resolve().parent.parent
 POLICY = {"policy": {"file": str(ROOT / "docs/results/rl_es_swingup_policy.npz")}}
-NAMES = [*STABILIZERS, *SWINGUPS, *(f"{s}+{t}" for s in SWINGUPS for t in STABILIZERS), *LOOP_BUILDERS]
+NAMES = [*STABILIZERS, *SWINGUPS, *(f"{s}+{t}" for s in SWINGUPS for t in STABILIZERS), *PLANNERS, *LOOP_BUILDERS]
+# a short MPC (the checks are of the protocol, not of the plan; a short horizon compiles faster)
+CONFIGS = {"policy": POLICY, "mpc": {"mpc": {"horizon": 4, "iterations": 1}}}
 N_STEPS, LANES = 3, 3
 
 
@@ -60,7 +62,7 @@ def expected(name: str) -> tuple[str, set]:
 
 
 def loop_of(name: str, plant):
-    return build(name, plant, POLICY if name in LOOP_BUILDERS else None, preset_name="qube2")
+    return build(name, plant, CONFIGS.get(name), preset_name="qube2")
 
 
 def container_types(tree) -> list[type]:
@@ -162,7 +164,7 @@ def test_open_loop_signals_conform(spec):
 
 
 def test_the_docs_table_lists_every_loop():
-    assert set(DOCS) == {*STABILIZERS, *SWINGUPS, "S+T", *LOOP_BUILDERS, "vel(C)"}
+    assert set(DOCS) == {*STABILIZERS, *SWINGUPS, "S+T", *PLANNERS, *LOOP_BUILDERS, "vel(C)"}
     assert DOCS["lqg"][1] == {f"xhat_{i}" for i in range(4)}  # the parser reads a row's keys
 
 

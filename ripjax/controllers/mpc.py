@@ -60,13 +60,13 @@ import numpy as np
 
 from ..dynamics import pendulum_energy, upright_energy, wrap_angle
 from ..ilqr import ilqr, policy_rollout, total_cost
-from ..integrate import rk4_step
+from ..integrate import derivative, rk4_step
 from ..params import PlantParams
 from .base import Controller
 from .swingup import nominal_model
 
 __all__ = ["MpcGains", "MpcState", "MPC_DEFAULTS", "mpc_gains", "mpc_controller", "mpc_model_step",
-           "mpc_residuals", "terminal_matrix", "warm_start"]  # fmt: skip
+           "mpc_residuals", "rk4_jacobians", "terminal_matrix", "warm_start"]  # fmt: skip
 
 # Defaults of the [mpc] table (closed_loop); weights per sample, on (theta, theta_dot,
 # alpha, alpha_dot) [1/rad^2, s^2/rad^2], energy (dimensionless), r [1/V^2].
@@ -179,6 +179,57 @@ def mpc_model_step(gains: MpcGains, x, u, substeps: int):
     return jnp.stack(xs)
 
 
+def rk4_jacobians(gains: MpcGains, X, U, substeps: int):
+    r"""The exact Jacobians of :func:`mpc_model_step` along a trajectory, from the vector field's.
+
+    For one RK4 step with stage points :math:`x_1 = x`, :math:`x_2 = x + \tfrac h2 k_1`,
+    :math:`x_3 = x + \tfrac h2 k_2`, :math:`x_4 = x + h k_3` and the vector field's Jacobians
+    :math:`F_i, g_i` there (``jax.jacfwd`` of :func:`ripjax.integrate.derivative`, one
+    evaluation per stage), the chain rule through the stages,
+    :math:`M_1 = F_1`, :math:`M_2 = F_2 (I + \tfrac h2 M_1)`, :math:`M_3 = F_3 (I + \tfrac h2 M_2)`,
+    :math:`M_4 = F_4 (I + h M_3)` (and the same for the input column), gives
+    :math:`A = I + \tfrac h6 (M_1 + 2 M_2 + 2 M_3 + M_4)`; substeps multiply. The same
+    numbers as ``jax.jacfwd`` of the RK4 step to round-off, at a fraction of the compile time
+    (the vector field is differentiated once, not through four nested stages).
+
+    Args:
+      gains: the MPC's gains (its model, ``ts``).
+      X: the states (N, 4) [rad, rad/s].
+      U: the inputs (N,) [V].
+      substeps: RK4 steps per sample (a Python int).
+
+    Returns:
+      ``(A, B)``: shapes ``(N, 4, 4)`` and ``(N, 4)``.
+    """
+    h = gains.ts / substeps
+
+    def vf(x, u):
+        return jnp.stack(derivative(gains.model, (x[0], x[1], x[2], x[3]), u, jnp.zeros((), x.dtype)))
+
+    jac = jax.vmap(jax.jacfwd(vf, argnums=(0, 1)), in_axes=(0, None))  # over the 4 stage points
+
+    def one(x, u):
+        eye = jnp.eye(4, dtype=x.dtype)
+        A, B = eye, jnp.zeros(4, x.dtype)
+        for _ in range(substeps):
+            k1 = vf(x, u)
+            k2 = vf(x + 0.5 * h * k1, u)
+            k3 = vf(x + 0.5 * h * k2, u)
+            pts = jnp.stack([x, x + 0.5 * h * k1, x + 0.5 * h * k2, x + h * k3])
+            F, g = jac(pts, u)
+            m1, n1 = F[0], g[0]
+            m2, n2 = F[1] @ (eye + 0.5 * h * m1), F[1] @ (0.5 * h * n1) + g[1]
+            m3, n3 = F[2] @ (eye + 0.5 * h * m2), F[2] @ (0.5 * h * n2) + g[2]
+            m4, n4 = F[3] @ (eye + h * m3), F[3] @ (h * n3) + g[3]
+            a = eye + (h / 6.0) * (m1 + 2.0 * m2 + 2.0 * m3 + m4)
+            b = (h / 6.0) * (n1 + 2.0 * n2 + 2.0 * n3 + n4)
+            A, B = a @ A, a @ B + b
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + vf(x + h * k3, u))
+        return A, B
+
+    return jax.vmap(one)(X, U)
+
+
 def mpc_residuals(gains: MpcGains):
     """The running and terminal residuals of the MPC's cost (module docstring).
 
@@ -283,7 +334,8 @@ def mpc_controller(horizon: int = 50, iterations: int = 2, substeps: int = 1) ->
         f = lambda x, u: mpc_model_step(gains, x, u, substeps)  # noqa: E731
         running, terminal = mpc_residuals(gains)
         U0 = warm_start(gains, cstate, f, running, terminal, x_hat)
-        res = ilqr(f, running, terminal, x_hat, U0, -gains.v_max, gains.v_max, iterations)
+        res = ilqr(f, running, terminal, x_hat, U0, -gains.v_max, gains.v_max, iterations,
+                   linearize=lambda X, U: rk4_jacobians(gains, X, U, substeps))  # fmt: skip
         u = jnp.clip(res.U[0], -gains.v_max, gains.v_max)
         mode = (jnp.abs(wrap_angle(y[1] - jnp.pi)) < ENGAGE_ANGLE).astype(jnp.int32)
         return u, MpcState(U=res.U, X=res.X, K=res.K, y_prev=y, v=v, cost=res.J, mode=mode,
