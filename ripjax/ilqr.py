@@ -33,7 +33,10 @@ One iteration (Li & Todorov 2004; the box as in Tassa, Mansard & Todorov 2014,
 3. forward pass for each step length :math:`a` of a fixed list (all at once, ``vmap``):
    :math:`u_k = \mathrm{clip}(\bar u_k + a k_k + K_k (x_k - \bar x_k), u_{lo}, u_{hi})`,
    :math:`x_{k+1} = f(x_k, u_k)`; the trajectory of least cost is kept, the old one if
-   none is better (the cost never increases).
+   none is better (the cost never increases). The regularization :math:`\mu` (Levenberg-
+   Marquardt) is divided by ``MU_FACTOR`` after an iteration that lowered the cost (not
+   below the given ``mu``) and multiplied by it after one that did not (at most ``MU_MAX``),
+   which turns a failed Gauss-Newton step into a shorter, gradient-like one.
 
 The iteration count is fixed (``lax.scan``), so the solver has the same cost for every
 member of a ``vmap`` and inside a controller's step. Every input stays within the box at
@@ -49,7 +52,8 @@ import jax.numpy as jnp
 
 __all__ = ["IlqrResult", "ILQR_STEPS", "rollout", "policy_rollout", "total_cost", "ilqr"]
 
-ILQR_STEPS = (1.0, 0.5, 0.25, 0.1)  # the forward pass's step lengths a, tried at once
+ILQR_STEPS = (1.0, 0.5, 0.25, 0.1, 0.03)  # the forward pass's step lengths a, tried at once
+MU_FACTOR, MU_MAX = 10.0, 1e8  # the regularization: times (or over) this per iteration; at most
 
 
 class IlqrResult(NamedTuple):
@@ -169,7 +173,8 @@ def ilqr(f: Callable, running: Callable, terminal: Callable, x0, U0, u_lo, u_hi,
       u_lo: the lower input bound (a scalar).
       u_hi: the upper input bound (a scalar), ``> u_lo``.
       iterations: the number of iterations (a Python int, >= 1: the trip count is fixed).
-      mu: the regularization added to :math:`Q_{uu}` (in the unit of the cost per input squared).
+      mu: the smallest regularization added to :math:`Q_{uu}`, the first one (in the unit of the
+        cost per input squared; module docstring).
       linearize: ``linearize(X, U) -> (A (N, n, n), B (N, n))``, the model's Jacobians along
         ``X`` (N, n), ``U`` (N,); ``None``: ``jax.jacfwd`` of ``f`` (a model with a cheaper exact
         form passes it: :func:`ripjax.controllers.mpc.rk4_jacobians`).
@@ -188,7 +193,7 @@ def ilqr(f: Callable, running: Callable, terminal: Callable, x0, U0, u_lo, u_hi,
     J = total_cost(running, terminal, X, U)
 
     def iteration(carry, _):
-        X, U, J, _K = carry
+        X, U, J, _K, mu_k = carry
         A, B = jac_f(X[:-1], U)
         r = jax.vmap(running)(X[:-1], U)
         jx, ju = jac_r(X[:-1], U)
@@ -198,7 +203,7 @@ def ilqr(f: Callable, running: Callable, terminal: Callable, x0, U0, u_lo, u_hi,
         luu = jnp.einsum("kr,kr->k", ju, ju)
         lux = jnp.einsum("kr,kri->ki", ju, jx)
         rn, jn = terminal(X[-1]), jac_t(X[-1])
-        k, K = _backward(A, B, lx, lu, lxx, luu, lux, jn.T @ rn, jn.T @ jn, U, u_lo, u_hi, mu)
+        k, K = _backward(A, B, lx, lu, lxx, luu, lux, jn.T @ rn, jn.T @ jn, U, u_lo, u_hi, mu_k)
         Xs, Us = jax.vmap(lambda a: _forward(f, x0, X, U, k, K, a, u_lo, u_hi))(steps)
         Js = jax.vmap(lambda xx, uu: total_cost(running, terminal, xx, uu))(Xs, Us)
         Js = jnp.where(jnp.isfinite(Js), Js, jnp.inf)
@@ -207,8 +212,10 @@ def ilqr(f: Callable, running: Callable, terminal: Callable, x0, U0, u_lo, u_hi,
         X = jnp.where(better, Xs[i], X)
         U = jnp.where(better, Us[i], U)
         J = jnp.where(better, Js[i], J)
-        return (X, U, J, K), J
+        mu_k = jnp.where(better, jnp.maximum(mu_k / MU_FACTOR, mu), jnp.minimum(mu_k * MU_FACTOR, MU_MAX))
+        return (X, U, J, K, mu_k), J
 
     K0 = jnp.zeros((U.shape[0], x0.shape[0]), dtype)
-    (X, U, J, K), costs = jax.lax.scan(iteration, (X, U, J, K0), None, length=iterations)
+    carry = (X, U, J, K0, jnp.asarray(mu, dtype))
+    (X, U, J, K, _), costs = jax.lax.scan(iteration, carry, None, length=iterations)
     return IlqrResult(X=X, U=U, J=J, K=K, costs=costs)

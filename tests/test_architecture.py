@@ -28,7 +28,7 @@ LAYERS = [
     ("ripjax.io", "ripjax.xla_flags"),
     ("ripjax.compile_cache", "ripjax.programs", "ripjax.params", "ripjax.kernels", "ripjax.sensors", "ripjax.data"),
     ("ripjax.dynamics", "ripjax.reference", "ripjax.distributions"),
-    ("ripjax.integrate", "ripjax.linear", "ripjax.riccati", "ripjax.viz"),
+    ("ripjax.integrate", "ripjax.linear", "ripjax.riccati", "ripjax.ilqr", "ripjax.viz"),
     ("ripjax.controllers",),
     ("ripjax.engine", "ripjax.trajopt", "ripjax.trajopt_casadi"),
     ("ripjax.batch", "ripjax.closed_loop"),

@@ -8,7 +8,7 @@ import re
 
 import pytest
 
-CORE = ("dynamics", "integrate", "engine", "kernels", "sensors", "params", "linear", "riccati")
+CORE = ("dynamics", "integrate", "engine", "kernels", "sensors", "params", "linear", "riccati", "ilqr")
 
 
 def _public_functions():
