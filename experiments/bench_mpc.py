@@ -19,8 +19,9 @@ the default ``[mpc]`` table: horizon 50 samples of 10 ms, 2 iLQR iterations per 
    success count and the swing-up time quantiles.
 
 ``python experiments/bench_mpc.py [--quick] [--out DIR]``; writes
-``docs/results/bench_mpc.{json,md}``. ``--quick``: 50 timed samples, B = 4, a sweep of 4
-plants over 0.5 s (what ``tests/test_mpc.py`` runs; no timing is asserted).
+``docs/results/bench_mpc.{json,md}``. ``--quick``: synthetic states instead of the
+nominal run's, 50 timed samples, B = 4, a sweep of 4 plants over 0.5 s (what
+``tests/test_mpc.py`` runs; no timing is asserted).
 """
 
 from __future__ import annotations
@@ -48,11 +49,15 @@ PRESET = "qube2"
 SAMPLE_2MS = 2e-3
 
 
-def loop_and_states(n: int):
+def loop_and_states(n: int, quick: bool = False):
     """The MPC loop and ``n`` observations: the states of a nominal swing-up from hanging,
-    every 10 ms sample (repeated when ``n`` is longer than the 5 s run)."""
+    every 10 ms sample (repeated when ``n`` is longer than the 5 s run); ``quick``: no run
+    (it would compile one more program), the pendulum angle from 0 to pi at 2 rad/s."""
     p = ripjax.preset(PRESET)
     loop = build("mpc", p, preset_name=PRESET)
+    if quick:
+        al = np.linspace(0.0, np.pi, n)
+        return loop, np.stack([0 * al, 0 * al, al, 0 * al + 2.0], axis=1), None, None
     cfg = loop.rollout_config(5.0, dt=1e-3, save_every=1)
     res = ripjax.rollout(p, loop.controller, loop.gains, jnp.asarray([0.0, 0.0, 0.05, 0.0]), cfg)
     x = np.asarray(res.trajectory.x)
@@ -90,7 +95,7 @@ def batched(loop, xs, B: int, repeats: int) -> dict:
     step = jax.jit(jax.vmap(loop.controller.step, in_axes=(None, 0, 0, None)))
     x = jnp.asarray(np.stack([xs[(7 * i) % len(xs)] for i in range(B)]))
     c = jax.vmap(loop.controller.init, in_axes=(None, 0))(g, x)
-    obs = Observation(x=x, y=x[:, ::2], u_prev=jnp.zeros(B))
+    obs = Observation(x=x, y=x[:, ::2], u_prev=jnp.zeros(B), active=jnp.ones(B, bool))
     t0 = time.perf_counter()
     u, c = step(g, c, obs, jnp.asarray(0.0))
     jax.block_until_ready(u)
@@ -133,7 +138,7 @@ def main(argv=None) -> int:
     n_samples = a.samples or (50 if q else 500)
     bs = [int(b) for b in (a.batches or ("4" if q else "16,256,1024")).split(",")]
     sweep_n, dur = a.sweep_n or (4 if q else 1000), a.duration or (0.5 if q else 5.0)
-    loop, xs, ok, t_up = loop_and_states(n_samples)
+    loop, xs, ok, t_up = loop_and_states(n_samples, q)
     cfg = loop.config["mpc"]
     res = {"preset": PRESET, "quick": q, "device": str(jax.devices()[0]), "cpu_count": os.cpu_count(),
            "load": list(os.getloadavg()), "ctrl_dt": loop.ctrl_dt, "mpc": cfg,
@@ -146,11 +151,11 @@ def main(argv=None) -> int:
                      for b in res["batched"])  # fmt: skip
     sq = s["swingup_time_p5_p50_p95"]
     fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    nominal = "" if q else f"Nominal swing-up from 0.05 rad: success {ok}, swing-up time {t_up:.2f} s.\n\n"
     text = (
         f"# MPC compute ({res['device']}, {res['cpu_count']} cores, load {res['load'][0]:.1f})\n\n"
         f"`mpc` on {PRESET}: horizon {cfg['horizon']} samples of {loop.ctrl_dt * 1e3:.0f} ms, "
-        f"{cfg['iterations']} iLQR iterations per sample. Nominal swing-up from 0.05 rad: "
-        f"success {ok}, swing-up time {t_up:.2f} s.\n\n"
+        f"{cfg['iterations']} iLQR iterations per sample.\n\n{nominal}"
         f"One instance, jitted step, after compile ({o['compile_s']:.1f} s), {o['samples']} samples: "
         f"median {o['median_us']:.0f} us, p90 {o['p90_us']:.0f}, p99 {o['p99_us']:.0f}, max {o['max_us']:.0f} us "
         f"per sample = {100 * o['share_of_2ms_median']:.0f} % of a 2 ms sample, "

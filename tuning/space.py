@@ -16,7 +16,9 @@ population of candidates is one ``vmap``.
 
 Tunable inside ``jit``: the leaves of the gains pytree -- the swing-up gains (``[pd]``,
 ``[ebpd]``, ``[energy]``), the supervisor's windows (``[supervisor]``), the L1 settings
-(``[l1]``, numeric keys) -- and the LQR and Kalman weights, entry by entry on the diagonal
+(``[l1]``, numeric keys), the MPC's weights, ``u_seed``, ``v_max`` and ``vel_cutoff_hz``
+(``[mpc]``; its horizon, iteration count and substeps shape the program and are set per
+configuration; its terminal matrix stays the one designed at build) -- and the LQR and Kalman weights, entry by entry on the diagonal
 (``lqr.Q0`` .. ``lqr.Q3``, ``lqr.R``, ``kalman.Vd0`` .. ``Vd3``, ``kalman.Vn0``, ``Vn1``),
 which :func:`design_writer` turns into gains with a Riccati solve per candidate
 (:mod:`ripjax.riccati`). Refused: ``[l1].Q`` and the LQR weights of an L1 loop (a Lyapunov
@@ -167,7 +169,11 @@ _REFUSED = {
 }
 _REFUSED_KEYS = {("l1", "Q"): "the L1 Lyapunov weight goes through a solve outside jit",
                  ("l1", "law"): "the L1 adaptation law is a choice, not a number",
-                 ("lqr", "discrete"): "the design method is a choice, not a number"}  # fmt: skip
+                 ("lqr", "discrete"): "the design method is a choice, not a number",
+                 ("mpc", "horizon"): "the MPC's horizon shapes the compiled program (tune one per configuration)",
+                 ("mpc", "iterations"): "the MPC's iteration count shapes the compiled program",
+                 ("mpc", "substeps"): "the MPC's RK4 substeps shape the compiled program",
+                 ("mpc", "model"): "the MPC's model is a preset's name, not a number"}  # fmt: skip
 RICCATI = "@riccati"  # first element of the path of an LQR/Kalman weight (solved inside jit)
 
 
@@ -206,6 +212,8 @@ def setting_path(name: str, controller: str) -> tuple[str, ...]:
         if table == "lqr" and st == "l1-lqg":
             raise SpaceError(f"{where} cannot be tuned inside jit: the L1 design's Lyapunov solve depends on the LQR gain")
         return (RICCATI, table, base, -1 if i is None else i)
+    if table == "mpc":  # its gains are the table's numeric keys, at the top (one law, no parts)
+        return (key,)
     if table not in (*_SWINGUP_TABLES, "supervisor", "l1"):
         raise SpaceError(f"{where} cannot be tuned")
     part = {"supervisor": (), "l1": ("stab",)}.get(table, ("swing",)) if sw is not None and st is not None else ()
