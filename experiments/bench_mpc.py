@@ -122,7 +122,8 @@ def sweep(n: int, duration: float) -> dict:
     q = res["quantiles"]["success"].get("swingup_time", {})
     return {"n": n, "duration_s": duration, "dtype": "float32", "chunks": res["timing"]["chunks"], "wall_s": wall,
             "timing": res["timing"], "success": res["success"], "diverged": res["diverged"],
-            "swingup_time_p5_p50_p95": [q.get("p5"), q.get("p50"), q.get("p95")]}  # fmt: skip
+            "swingup_time_p5_p50_p95": [q.get("p5"), q.get("p50"), q.get("p95")],
+            "sensitivity_ranking": res["sensitivity"]["ranking_by_mutual_information"]}  # fmt: skip
 
 
 def main(argv=None) -> int:
@@ -165,7 +166,8 @@ def main(argv=None) -> int:
         f"Sweep: {s['n']} plants (qube2-tolerances, from hanging), {s['duration_s']} s each, float32, "
         f"{s['chunks']} jitted call(s): wall {s['wall_s']:.1f} s (compile {s['timing']['compile_s']:.1f} s, "
         f"run {s['timing']['run_s']:.1f} s); success {s['success']} of {s['n']}, diverged {s['diverged']}; "
-        f"swing-up time p5/p50/p95 {fmt(sq[0])} / {fmt(sq[1])} / {fmt(sq[2])} s.\n"
+        f"swing-up time p5/p50/p95 {fmt(sq[0])} / {fmt(sq[1])} / {fmt(sq[2])} s; "
+        f"success by mutual information: {', '.join(s['sensitivity_ranking'][:3]) or '-'}.\n"
     )
     if a.out is None:
         from _results import write_results

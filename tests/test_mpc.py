@@ -138,9 +138,10 @@ def _simulate(capsys, tmp_path, mpc_table: dict | None):
 @pytest.mark.slow
 def test_mpc_swings_up_and_balances_with_its_model_and_under_mismatch_within_its_voltage(capsys, tmp_path):
     nominal = _simulate(capsys, tmp_path, None)
-    assert nominal["success"] and nominal["swingup_time"] < 1.0 and not nominal["diverged"]
+    assert nominal["success"] and not nominal["diverged"]
+    assert abs(nominal["swingup_time"] - 0.45) <= 0.02  # docs/controllers.md, "MPC"
     mismatch = _simulate(capsys, tmp_path, {"model": "qube2-courseware"})  # the plant stays the identified qube2
-    assert mismatch["success"] and mismatch["swingup_time"] < 3.0
+    assert mismatch["success"] and abs(mismatch["swingup_time"] - 2.38) <= 0.1  # docs/controllers.md
     limited = _simulate(capsys, tmp_path, {"v_max": 6.0})
     assert limited["u_max"] <= 6.0 + 1e-12  # every applied command within the MPC's constraint (the plant allows 10 V)
     assert limited["u_max"] > 5.9 and not limited["diverged"]  # the constraint is active: a swing-up saturates

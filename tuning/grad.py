@@ -200,6 +200,8 @@ def smooth_controller(name: str, v_max: float, surrogate: Surrogate = Surrogate(
     from ripjax.controllers.lqg import lqg_controller, lqr_controller
 
     sw, st = parse_name(name)
+    if sw == st:  # a loop that is both (an MPC, a learned policy): no surrogate written for it
+        raise GradError(f"the gradient tuner has no smooth surrogate of closed loop {name!r}: use the GA or CMA-ES")
     s = surrogate
     stab = {"lqr": lqr_controller, "lqg": lqg_controller, "l1-lqg": l1_lqg_controller}[st]() if st else None
     swing = _swing_step(sw, s) if sw else None
