@@ -82,6 +82,7 @@ def test_ilqr_stays_in_the_box_and_never_raises_the_cost():
     assert costs[0] <= j0 and np.all(np.diff(costs) <= 0) and costs[-1] < j0
 
 
+@pytest.mark.slow
 def test_rk4_jacobians_are_jacfwd_of_the_model_step():
     g = mpc_gains(ripjax.preset("qube2"), 0.01)
     X = jnp.asarray(np.random.default_rng(0).normal(size=(3, 4)))

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..closed_loop import LOOP_BUILDERS, ClosedLoop, parse_name
+from ..closed_loop import LOOP_BUILDERS, PLANNERS, ClosedLoop, parse_name
 from ..dynamics import motor_gains, pivot_inertia, upright_energy
 from ..errors import RipjaxError
 from ..params import PlantParams
@@ -259,6 +259,9 @@ def build_program(loop: ClosedLoop, v_max: float, rig_gains=None) -> Program:
     prog.const("PI", np.pi)
     prog.const("V_MAX", v_max)
     prog.state["u_prev"] = 0.0
+    if loop.name in PLANNERS:
+        raise ExportError(f"closed loop {loop.name!r} has no code emitter (an online optimizer: its solver would have "
+                          "to be written out)")  # fmt: skip
     if loop.name in LOOP_BUILDERS:
         if loop.name not in PROGRAM_BUILDERS:
             raise ExportError(f"closed loop {loop.name!r} has no code emitter")

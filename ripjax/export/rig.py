@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..closed_loop import LOOP_BUILDERS, ClosedLoop, parse_name
+from ..closed_loop import LOOP_BUILDERS, PLANNERS, ClosedLoop, parse_name
 from ..controllers.base import Controller, Observation
 from ..sensors import measure
 
@@ -78,9 +78,10 @@ def with_velocity_estimate(inner: Controller) -> Controller:
 
 def reads_state(name: str) -> bool:
     """Whether the closed loop ``name`` reads the full state (everything but plain ``lqg``
-    and ``l1-lqg``, which read the angles and the previous input, and a learned ``policy``,
-    which filters the angles itself as it did in training)."""
-    if name in LOOP_BUILDERS:
+    and ``l1-lqg``, which read the angles and the previous input, a learned ``policy``,
+    which filters the angles itself as it did in training, and ``mpc``, which has its own
+    velocity filter)."""
+    if name in LOOP_BUILDERS or name in PLANNERS:
         return False
     sw, st = parse_name(name)
     return not (sw is None and st in ("lqg", "l1-lqg"))
