@@ -50,7 +50,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-__all__ = ["IlqrResult", "ILQR_STEPS", "rollout", "policy_rollout", "total_cost", "ilqr"]
+__all__ = ["IlqrResult", "ILQR_STEPS", "rollout", "total_cost", "ilqr"]
 
 ILQR_STEPS = (1.0, 0.5, 0.25, 0.1, 0.03)  # the forward pass's step lengths a, tried at once
 MU_FACTOR, MU_MAX = 10.0, 1e8  # the regularization: times (or over) this per iteration; at most
@@ -128,25 +128,6 @@ def _backward(A, B, lx, lu, lxx, luu, lux, vx, vxx, U, u_lo, u_hi, mu):
     return k, K
 
 
-def policy_rollout(f: Callable, x0, X, U, K, u_lo, u_hi):
-    r"""The states and inputs of the time-varying affine policy
-    :math:`u_k = \mathrm{clip}(\bar u_k + K_k (x_k - \bar x_k), u_{lo}, u_{hi})` from ``x0``.
-
-    Args:
-      f: the discrete model, ``f(x, u) -> x_next``.
-      x0: the start state, shape ``(n,)``.
-      X: the nominal states :math:`\bar x`, shape ``(N + 1, n)`` (the last one is not used).
-      U: the nominal inputs :math:`\bar u`, shape ``(N,)``.
-      K: the feedback gains, shape ``(N, n)``.
-      u_lo: the lower input bound.
-      u_hi: the upper input bound.
-
-    Returns:
-      ``(X, U)`` of the policy's trajectory, shapes ``(N + 1, n)`` and ``(N,)``.
-    """
-    return _forward(f, x0, X, U, jnp.zeros_like(U), K, 0.0, u_lo, u_hi)
-
-
 def _forward(f, x0, X, U, k, K, a, u_lo, u_hi):
     """The forward pass at step length ``a`` (module docstring, step 3): ``(X, U)``."""
 
@@ -161,7 +142,7 @@ def _forward(f, x0, X, U, k, K, a, u_lo, u_hi):
 
 
 def ilqr(f: Callable, running: Callable, terminal: Callable, x0, U0, u_lo, u_hi, iterations: int,
-         mu: float = 1e-6, linearize: Callable | None = None):  # fmt: skip
+         mu: float = 1e-6, linearize: Callable | None = None, X0=None):  # fmt: skip
     """Box-constrained iLQR (module docstring): ``iterations`` iterations from the inputs ``U0``.
 
     Args:
@@ -178,6 +159,8 @@ def ilqr(f: Callable, running: Callable, terminal: Callable, x0, U0, u_lo, u_hi,
       linearize: ``linearize(X, U) -> (A (N, n, n), B (N, n))``, the model's Jacobians along
         ``X`` (N, n), ``U`` (N,); ``None``: ``jax.jacfwd`` of ``f`` (a model with a cheaper exact
         form passes it: :func:`ripjax.controllers.mpc.rk4_jacobians`).
+      X0: the states of ``U0`` from ``x0`` (N + 1, n) where the caller has them (``U0`` then
+        within the box already); ``None``: rolled out here.
 
     Returns:
       an :class:`IlqrResult`; every input within ``[u_lo, u_hi]``, the cost not above that of
@@ -189,7 +172,7 @@ def ilqr(f: Callable, running: Callable, terminal: Callable, x0, U0, u_lo, u_hi,
     jac_r = jax.vmap(jax.jacfwd(running, argnums=(0, 1)))
     jac_t = jax.jacfwd(terminal)
     U = jnp.clip(U0, u_lo, u_hi)
-    X = rollout(f, x0, U)
+    X = rollout(f, x0, U) if X0 is None else X0
     J = total_cost(running, terminal, X, U)
 
     def iteration(carry, _):

@@ -59,7 +59,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..dynamics import pendulum_energy, upright_energy, wrap_angle
-from ..ilqr import ilqr, policy_rollout, total_cost
+from ..ilqr import ilqr, total_cost
 from ..integrate import derivative, rk4_step
 from ..params import PlantParams
 from .base import Controller
@@ -266,10 +266,14 @@ def _error(gains: MpcGains, x):
 def warm_start(gains: MpcGains, cstate: MpcState, f, running, terminal, x_hat):
     r"""The first guess of this sample's plan: the cheaper of two rollouts from ``x_hat``.
 
-    (a) The last plan's policy shifted by one sample, :math:`u_k = \mathrm{clip}(\bar u_{k+1}
-    + K_{k+1}(x_k - \bar x_{k+1}))`, its last step the terminal LQR law (at the first sample:
-    the constant ``u_seed``); (b) the LQR law :math:`u = \mathrm{clip}(-K_{lqr} e(x))` over the
-    whole horizon, which wins near the upright after a disturbance the plan did not foresee.
+    Both are affine policies in the state difference :math:`d(x, \bar x)` (its
+    :math:`\alpha` entry wrapped), :math:`u_k = \mathrm{clip}(\bar u_k + K_k d(x_k, \bar x_k))`,
+    run as one ``vmap`` of one scan: (a) the last plan's policy shifted by one sample
+    (:math:`\bar u_{k+1}, \bar x_{k+1}, K_{k+1}`), its last step the terminal LQR law (at the
+    first sample: the constant ``u_seed``, no feedback); (b) the LQR law
+    :math:`u = \mathrm{clip}(-K_{lqr} e(x))` over the whole horizon (:math:`\bar u = 0`,
+    :math:`\bar x` the upright), which wins near the upright after a disturbance the plan did
+    not foresee.
 
     Args:
       gains: the MPC's gains.
@@ -280,25 +284,36 @@ def warm_start(gains: MpcGains, cstate: MpcState, f, running, terminal, x_hat):
       x_hat: the state estimate (4,).
 
     Returns:
-      the inputs ``U0`` (N,) within the voltage limit.
+      ``(X0, U0)``: the chosen rollout's states (N + 1, 4) and inputs (N,), within the voltage limit.
     """
     lo, hi = -gains.v_max, gains.v_max
     X, U, K = cstate.X, cstate.U, cstate.K
-    k_lqr = -gains.K_lqr.astype(x_hat.dtype)
-    Xs = jnp.concatenate([X[1:], X[-1:]])
+    dt = x_hat.dtype
+    k_lqr = -gains.K_lqr.astype(dt)
+    top = jnp.stack([gains.theta_ref, 0.0, jnp.pi, 0.0]).astype(dt)
+    Xs = jnp.concatenate([X[1:-1], X[-1:]])  # (N, 4): the nominal state of step k is x_{k+1}
     Us = jnp.concatenate([U[1:], (k_lqr @ _error(gains, X[-1]))[None]])
     Ks = jnp.concatenate([K[1:], k_lqr[None]])
     started = cstate.started
-    Xa, Ua = policy_rollout(f, x_hat, Xs, jnp.where(started, Us, U), jnp.where(started, Ks, 0.0 * K), lo, hi)
+    Xbar = jnp.stack([Xs, jnp.broadcast_to(top, Xs.shape)])
+    Ubar = jnp.stack([jnp.where(started, Us, U), jnp.zeros_like(U)])
+    Kbar = jnp.stack([jnp.where(started, Ks, 0.0 * K), jnp.broadcast_to(k_lqr, K.shape)])
 
-    def lqr_law(x, _):
-        u = jnp.clip(k_lqr @ _error(gains, x), lo, hi)
-        return f(x, u), (x, u)
+    def policy(xb, ub, kb):
+        def body(x, inp):
+            xk, uk, kk = inp
+            d = x - xk
+            d = jnp.stack([d[0], d[1], wrap_angle(d[2]), d[3]])
+            u = jnp.clip(uk + kk @ d, lo, hi)
+            return f(x, u), (x, u)
 
-    xn, (Xb, Ub) = jax.lax.scan(lqr_law, x_hat, None, length=U.shape[0])
-    Xb = jnp.concatenate([Xb, xn[None]])
-    use_a = total_cost(running, terminal, Xa, Ua) <= total_cost(running, terminal, Xb, Ub)
-    return jnp.where(use_a, Ua, Ub)
+        xn, (xs, us) = jax.lax.scan(body, x_hat, (xb, ub, kb))
+        return jnp.concatenate([xs, xn[None]]), us
+
+    Xc, Uc = jax.vmap(policy)(Xbar, Ubar, Kbar)
+    J = jax.vmap(lambda xx, uu: total_cost(running, terminal, xx, uu))(Xc, Uc)
+    i = jnp.where(J[0] <= J[1], 0, 1)
+    return Xc[i], Uc[i]
 
 
 @functools.cache
@@ -333,8 +348,8 @@ def mpc_controller(horizon: int = 50, iterations: int = 2, substeps: int = 1) ->
         x_hat = jnp.stack([y[0], v[0], y[1], v[1]])
         f = lambda x, u: mpc_model_step(gains, x, u, substeps)  # noqa: E731
         running, terminal = mpc_residuals(gains)
-        U0 = warm_start(gains, cstate, f, running, terminal, x_hat)
-        res = ilqr(f, running, terminal, x_hat, U0, -gains.v_max, gains.v_max, iterations,
+        X0, U0 = warm_start(gains, cstate, f, running, terminal, x_hat)
+        res = ilqr(f, running, terminal, x_hat, U0, -gains.v_max, gains.v_max, iterations, X0=X0,
                    linearize=lambda X, U: rk4_jacobians(gains, X, U, substeps))  # fmt: skip
         u = jnp.clip(res.U[0], -gains.v_max, gains.v_max)
         mode = (jnp.abs(wrap_angle(y[1] - jnp.pi)) < ENGAGE_ANGLE).astype(jnp.int32)
