@@ -8,9 +8,13 @@ the default ``[mpc]`` table: horizon 50 samples of 10 ms, 2 iLQR iterations per 
    the velocity filter, the warm start, the iLQR iterations), called from Python once per
    sample with a fresh observation each time (the states of a nominal swing-up, so the
    solver sees what it sees in the loop), synchronized after each call, after a warm-up:
-   median, 90th and 99th percentile and max per sample [us], against the 2 ms sample of
-   the other loops and the MPC's own 10 ms. CPU, this process's one device (XLA's CPU
-   client may use more than one thread inside a call).
+   median, 90th and 99th percentile and max per sample [us] of the wall time, against the
+   2 ms sample of the other loops and the MPC's own 10 ms, and the same of the process's
+   CPU time per call (``time.process_time``: what the call computed, without the time the
+   process waited for a core on a shared machine). CPU, this process's one device (XLA's
+   CPU client may use more than one thread inside a call). ``--passes`` passes over the
+   samples (each from a fresh controller state): on a shared machine the least disturbed
+   pass's median is the closest to the cost on a core of one's own.
 2. Batched: ``vmap`` of the step over ``B`` instances (each its own state and
    observation), one jitted call per sample: samples per second.
 3. A sweep: ``ripjax.sweep.run_sweep`` over ``--sweep-n`` plants drawn from the
@@ -65,7 +69,7 @@ def loop_and_states(n: int, quick: bool = False):
     return loop, x, bool(res.metrics.success), float(res.metrics.swingup_time)
 
 
-def one_instance(loop, xs, warmup: int = 5) -> dict:
+def one_instance(loop, xs, passes: int, warmup: int = 5) -> dict:
     step = jax.jit(loop.controller.step)
     g = loop.gains
     c = loop.controller.init(g, jnp.asarray(xs[0]))
@@ -77,15 +81,24 @@ def one_instance(loop, xs, warmup: int = 5) -> dict:
     for o in obs[:warmup]:
         u, c = step(g, c, o, jnp.asarray(0.0))
     jax.block_until_ready(u)
-    ts = []
-    for o in obs:
-        t0 = time.perf_counter()
-        u, c = step(g, c, o, jnp.asarray(0.0))
-        jax.block_until_ready(u)
-        ts.append(time.perf_counter() - t0)
-    us = 1e6 * np.asarray(ts)
-    return {"samples": len(ts), "compile_s": compile_s, "median_us": float(np.median(us)),
+    ts, cpu, medians = [], [], []
+    for _ in range(passes):
+        c = loop.controller.init(g, jnp.asarray(xs[0]))
+        t_pass = []
+        for o in obs:
+            t0, c0 = time.perf_counter(), time.process_time()
+            u, c = step(g, c, o, jnp.asarray(0.0))
+            jax.block_until_ready(u)
+            t_pass.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+        ts += t_pass
+        medians.append(1e6 * float(np.median(t_pass)))
+    us, cus = 1e6 * np.asarray(ts), 1e6 * np.asarray(cpu)
+    return {"samples": len(ts), "passes": passes, "pass_medians_us": medians, "best_pass_median_us": min(medians),
+            "compile_s": compile_s, "median_us": float(np.median(us)),
             "p90_us": float(np.percentile(us, 90)), "p99_us": float(np.percentile(us, 99)), "max_us": float(us.max()),
+            "cpu_median_us": float(np.median(cus)), "cpu_p99_us": float(np.percentile(cus, 99)),
+            "cpu_max_us": float(cus.max()),
             "share_of_2ms_median": float(np.median(us)) / (1e6 * SAMPLE_2MS),
             "share_of_ctrl_dt_median": float(np.median(us)) / (1e6 * loop.ctrl_dt)}  # fmt: skip
 
@@ -106,8 +119,9 @@ def batched(loop, xs, B: int, repeats: int) -> dict:
         u, c = step(g, c, obs, jnp.asarray(0.0))
         jax.block_until_ready(u)
         ts.append(time.perf_counter() - t0)
-    t = statistics.median(ts)
-    return {"B": B, "compile_s": compile_s, "call_s_median": t, "samples_per_s": B / t, "us_per_instance": 1e6 * t / B}
+    t, t_min = statistics.median(ts), min(ts)
+    return {"B": B, "compile_s": compile_s, "call_s_median": t, "samples_per_s": B / t, "us_per_instance": 1e6 * t / B,
+            "call_s_min": t_min, "samples_per_s_best": B / t_min}  # fmt: skip
 
 
 def sweep(n: int, duration: float) -> dict:
@@ -131,6 +145,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="50 samples, B = 4, a 4-plant 0.5 s sweep")
     ap.add_argument("--out", type=Path, default=None, help="folder for bench_mpc.{json,md} (default docs/results)")
     ap.add_argument("--samples", type=int, default=None)
+    ap.add_argument("--passes", type=int, default=None, help="passes over the samples (default 5; quick 1)")
     ap.add_argument("--batches", default=None, help="comma-separated B (default 16,256,1024)")
     ap.add_argument("--sweep-n", type=int, default=None)
     ap.add_argument("--duration", type=float, default=None)
@@ -144,12 +159,12 @@ def main(argv=None) -> int:
     res = {"preset": PRESET, "quick": q, "device": str(jax.devices()[0]), "cpu_count": os.cpu_count(),
            "load": list(os.getloadavg()), "ctrl_dt": loop.ctrl_dt, "mpc": cfg,
            "nominal_swingup": {"success": ok, "swingup_time_s": t_up},
-           "one_instance": one_instance(loop, xs),
+           "one_instance": one_instance(loop, xs, a.passes or (1 if q else 5)),
            "batched": [batched(loop, xs, B, 3 if q else 10) for B in bs],
            "sweep": sweep(sweep_n, dur)}  # fmt: skip
     o, s = res["one_instance"], res["sweep"]
-    rows = "\n".join(f"| {b['B']} | {b['call_s_median'] * 1e3:.2f} | {b['samples_per_s']:.0f} | {b['us_per_instance']:.0f} |"
-                     for b in res["batched"])  # fmt: skip
+    rows = "\n".join(f"| {b['B']} | {b['call_s_median'] * 1e3:.2f} | {b['samples_per_s']:.0f} | {b['us_per_instance']:.0f} "
+                     f"| {b['samples_per_s_best']:.0f} |" for b in res["batched"])  # fmt: skip
     sq = s["swingup_time_p5_p50_p95"]
     fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
     nominal = "" if q else f"Nominal swing-up from 0.05 rad: success {ok}, swing-up time {t_up:.2f} s.\n\n"
@@ -157,12 +172,16 @@ def main(argv=None) -> int:
         f"# MPC compute ({res['device']}, {res['cpu_count']} cores, load {res['load'][0]:.1f})\n\n"
         f"`mpc` on {PRESET}: horizon {cfg['horizon']} samples of {loop.ctrl_dt * 1e3:.0f} ms, "
         f"{cfg['iterations']} iLQR iterations per sample.\n\n{nominal}"
-        f"One instance, jitted step, after compile ({o['compile_s']:.1f} s), {o['samples']} samples: "
+        f"One instance, jitted step, after compile ({o['compile_s']:.1f} s), {o['passes']} pass(es) of "
+        f"{o['samples'] // o['passes']} samples: median of the least disturbed pass {o['best_pass_median_us']:.0f} us "
+        f"(pass medians {', '.join(f'{m:.0f}' for m in o['pass_medians_us'])}); all samples: "
         f"median {o['median_us']:.0f} us, p90 {o['p90_us']:.0f}, p99 {o['p99_us']:.0f}, max {o['max_us']:.0f} us "
         f"per sample = {100 * o['share_of_2ms_median']:.0f} % of a 2 ms sample, "
-        f"{100 * o['share_of_ctrl_dt_median']:.0f} % of the MPC's {loop.ctrl_dt * 1e3:.0f} ms sample.\n\n"
-        f"Batched (vmap of the step, one call per sample):\n\n| B | call [ms] | samples/s | us per instance |\n"
-        f"|---|---|---|---|\n{rows}\n\n"
+        f"{100 * o['share_of_ctrl_dt_median']:.0f} % of the MPC's {loop.ctrl_dt * 1e3:.0f} ms sample. "
+        f"CPU time per sample: median {o['cpu_median_us']:.0f} us, p99 {o['cpu_p99_us']:.0f}, max {o['cpu_max_us']:.0f} us.\n\n"
+        f"Batched (vmap of the step, one call per sample; medians, and the fastest call's rate):\n\n"
+        f"| B | call [ms] | samples/s | us per instance | samples/s, fastest call |\n"
+        f"|---|---|---|---|---|\n{rows}\n\n"
         f"Sweep: {s['n']} plants (qube2-tolerances, from hanging), {s['duration_s']} s each, float32, "
         f"{s['chunks']} jitted call(s): wall {s['wall_s']:.1f} s (compile {s['timing']['compile_s']:.1f} s, "
         f"run {s['timing']['run_s']:.1f} s); success {s['success']} of {s['n']}, diverged {s['diverged']}; "

@@ -139,7 +139,8 @@ def parse_name(name: str) -> tuple[str | None, str | None]:
         return parts[0], parts[1]
     raise ConfigError(
         f"unknown controller {name!r}: use a stabilizer ({', '.join(STABILIZERS)}), a swing-up "
-        f"({', '.join(SWINGUPS)}), SWINGUP+STABILIZER, e.g. ebpd+l1-lqg, {', '.join(PLANNERS)}, or a trained {', '.join(LOOP_BUILDERS)}"
+        f"({', '.join(SWINGUPS)}), SWINGUP+STABILIZER, e.g. ebpd+l1-lqg, {', '.join(PLANNERS)}, "
+        f"or a trained {', '.join(LOOP_BUILDERS)}"
     )
 
 

@@ -194,6 +194,7 @@ def test_bench_quick_mode_runs(tmp_path):
     assert bench_mpc.main(["--quick", "--out", str(tmp_path)]) == 0
     res = json.loads((tmp_path / "bench_mpc.json").read_text())
     assert res["one_instance"]["samples"] == 50 and res["one_instance"]["median_us"] > 0
+    assert res["one_instance"]["cpu_median_us"] > 0
     assert res["batched"][0]["B"] == 4 and res["batched"][0]["samples_per_s"] > 0
     assert res["sweep"]["n"] == 4 and res["sweep"]["chunks"] == 1  # one jitted call
     assert (tmp_path / "bench_mpc.md").read_text().startswith("# MPC compute")

@@ -30,7 +30,7 @@ def add_parser(subparsers):
     add_plant_args(p)
     p.add_argument("--controller", default=None,
                    help="open-loop (default), lqr, lqg, l1-lqg, energy, pd, ebpd, or SWINGUP+STABILIZER (e.g. "
-                        "ebpd+l1-lqg), or policy (a learned policy, [policy] file in --config); default: the [run] table's of "
+                        "ebpd+l1-lqg), mpc (model predictive control), or policy (a learned policy, [policy] file in --config); default: the [run] table's of "
                         "--config, else open-loop")  # fmt: skip
     p.add_argument("--config", default=None, metavar="FILE.toml",
                    help="closed-loop settings (see --print-config); a [run] table (tune's closed_loop.toml) gives "

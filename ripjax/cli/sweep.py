@@ -33,7 +33,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``sweep`` subcommand to ``ripjax``'s subparsers."""
     p = subparsers.add_parser("sweep", help="Monte Carlo robustness sweep over plant distributions")
     add_plant_args(p)
-    p.add_argument("--controller", default=None, help="closed loop: lqr, lqg, l1-lqg, SWINGUP+STABILIZER (energy+lqg), or policy (--config's [policy] file)")
+    p.add_argument("--controller", default=None, help="closed loop: lqr, lqg, l1-lqg, SWINGUP+STABILIZER (energy+lqg), mpc, or policy (--config's [policy] file)")
     p.add_argument("--config", default=None, metavar="FILE.toml", help="closed-loop settings (ripjax simulate --print-config)")
     d = p.add_mutually_exclusive_group()
     d.add_argument("--dist", default=None, metavar="FILE.toml", help="distribution file (docs/sweeps.md)")

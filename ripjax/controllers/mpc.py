@@ -156,8 +156,8 @@ def mpc_gains(model: PlantParams, ts: float, *, v_max: float | None = None, thet
     P, K = terminal_matrix(model, q, w["r"], ts)
     v_max = float(model.V_max) if v_max is None else float(v_max)
     f64 = lambda v: jnp.asarray(v, jnp.float64)  # noqa: E731
-    return MpcGains(model=nominal_model(model), P=f64(P), K_lqr=f64(K), v_max=f64(v_max), ts=f64(ts), theta_ref=f64(theta_ref),
-                    **{k: f64(v) for k, v in w.items()})  # fmt: skip
+    return MpcGains(model=nominal_model(model), P=f64(P), K_lqr=f64(K), v_max=f64(v_max), ts=f64(ts),
+                    theta_ref=f64(theta_ref), **{k: f64(v) for k, v in w.items()})  # fmt: skip
 
 
 def mpc_model_step(gains: MpcGains, x, u, substeps: int):
