@@ -6,7 +6,7 @@
 - iLQR agrees with the trajectory optimizer: on the fixed-time problem at trajopt's
   minimum time ``T`` (qube2, its committed solution, ``docs/results/trajopt_min_time.json``:
   the same 60 intervals of 4 RK4 substeps, upright at rest at ``T`` as a terminal penalty),
-  started from a bang-bang guess with every switch 15 % late, iLQR finds trajopt's
+  started from ``u = 0``, 100 iterations of iLQR find trajopt's
   bang-bang voltage: the same number of switches, each within 0.1 of an interval
   (``0.1 T / n``, 0.74 ms: the tolerance of trajopt's own IPOPT cross-check of the switch
   times), and ends within 1e-3 rad of upright.
@@ -105,16 +105,11 @@ def test_ilqr_finds_the_trajopt_minimum_time_voltage():
     T, sw = res_q["T"], np.asarray(res_q["switch_times"])
     p = ripjax.preset("qube2")
     g = mpc_gains(p, T / n)  # the model step over one interval T / n, in `sub` RK4 steps (trajopt's)
-    t_mid = (np.arange(n) + 0.5) * T / n
-
-    def bang(s):
-        return p.V_max * res_q["first_sign"] * (-1.0) ** np.searchsorted(s, t_mid)
-
     w = 1e4  # terminal penalty on (theta_dot / 10, alpha - pi, alpha_dot / 10): theta is free, as in trajopt
     res = jax.jit(lambda U0: ilqr(
         lambda x, u: mpc_model_step(g, x, u, sub), lambda x, u: 1e-3 * u[None],
         lambda x: np.sqrt(w) * jnp.stack([x[1] / 10, x[2] - np.pi, x[3] / 10]), jnp.zeros(4), U0,
-        -p.V_max, p.V_max, 60, linearize=lambda X, U: rk4_jacobians(g, X, U, sub)))(jnp.asarray(bang(1.15 * sw)))  # fmt: skip
+        -p.V_max, p.V_max, 100, linearize=lambda X, U: rk4_jacobians(g, X, U, sub)))(jnp.zeros(n))  # fmt: skip
     V = np.asarray(res.U)
     assert np.all(np.abs(V) <= p.V_max)
     s = switch_times(np.arange(n + 1) * T / n, V, p.V_max)["switch_times"]
