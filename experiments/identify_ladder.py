@@ -53,8 +53,19 @@ RUNGS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("+ Coulomb + k_s + J_a + delay (<= 1 sample)", COULOMB + ("k_s", "J_a", "delay")),
     ("viscous + k_s + J_a + delay (no Coulomb)", VISCOUS + ("k_s", "J_a", "delay")),
     ("+ Coulomb + k_s + J_a + V_off", COULOMB + ("k_s", "J_a", "V_off")),
+    # the gray-box residual on the selected rung (experiments/identify_graybox.py) adds an arm
+    # acceleration that follows alpha_dot: is it the coupling m_p l_a l_1 (l_a fixed at the
+    # course-ware's 85 mm)?
+    ("viscous + k_s + J_a + delay + coupling l_a", VISCOUS + ("k_s", "J_a", "delay", "l_a")),
 )
 QUICK = (0, 2, 5)  # rungs of the quick mode
+# Rungs fitted with a smoother Coulomb friction: without the spring, Coulomb friction at the
+# shaft fits large (c_a ~ 8e-3 N m), and with the default smoothing (omega_c = 0.05 rad/s) its
+# slope c_a / omega_c at zero speed makes the replay rough in the parameters: the fit creeps
+# and does not converge (Newton decrement 1.8 after 240 iterations; 0.012 after 600 with RK4 at
+# 1 ms). With omega_c = 0.5 rad/s (the friction at 76 % of c_a at 0.5 rad/s, a fraction of the
+# arm's speeds in these logs) it converges in under 200 iterations, with the same held-out score.
+SMOOTHER = {2: 0.5, 4: 0.5}  # rung index -> omega_c [rad/s]
 H_THETA, H_ALPHA = "50 ms", "100 ms"  # validate's 0.05 and 0.1 s: 6 and 12 samples of 8 ms = 48 and 96 ms
 TOLERANCE = 0.02
 
@@ -90,7 +101,8 @@ def run(d: Path, *, quick: bool = False) -> dict:
             continue
         t0 = time.perf_counter()
         if fields:
-            r = identify(train, start, fields=fields, heldout=held, cfg=cfg)
+            p0 = start._replace(omega_c=SMOOTHER[i]) if i in SMOOTHER and not quick else start
+            r = identify(train, p0, fields=fields, heldout=held, cfg=cfg)
             err, fit = r.errors_fit, dict(values=r.fit.values(), se=r.fit.standard_errors(), converged=r.fit.converged,
                                           stopped=r.fit.reason, iterations=r.fit.n_iter, at_bound=r.fit.at_bound(),
                                           cost=r.fit.cost, sigma=r.fit.sigma.tolist())
@@ -98,7 +110,8 @@ def run(d: Path, *, quick: bool = False) -> dict:
             err, fit = base, dict(values={}, converged=True, stopped="nothing fitted", iterations=0)
         th, al = _median(err, H_THETA, "theta"), _median(err, H_ALPHA, "alpha")
         rth, ral = th / _median(base, H_THETA, "theta"), al / _median(base, H_ALPHA, "alpha")
-        rows.append(dict(name=name, fields=list(fields), theta_48ms=th, alpha_96ms=al, ratio_theta=rth, ratio_alpha=ral,
+        rows.append(dict(name=name, fields=list(fields), omega_c=float(r.fit.params.omega_c) if fields else None,
+                         theta_48ms=th, alpha_96ms=al, ratio_theta=rth, ratio_alpha=ral,
                          score=0.5 * (rth + ral), errors=err, fit_s=time.perf_counter() - t0, **fit))
         print(f"{name}: theta@48 {th * 1e3:.1f} mrad, alpha@96 {al * 1e3:.1f} mrad, score {0.5 * (rth + ral):.3f} "
               f"({rows[-1]['fit_s']:.0f} s, converged {fit['converged']})", flush=True)
@@ -161,7 +174,13 @@ def table(r: dict) -> str:
     for x in r["rungs"]:
         lines.append(f"| {x['name']} | {', '.join(f'`{f}`' for f in x['fields']) or '—'} | {x['theta_48ms'] * 1e3:.1f} | "
                      f"{x['alpha_96ms'] * 1e3:.1f} | {x['ratio_theta']:.3f} | {x['ratio_alpha']:.3f} | **{x['score']:.3f}** | "
-                     f"{'yes' if x['converged'] else 'NO'} ({x['iterations']}) |")
+                     f"{'yes' if x['converged'] else 'NO'} ({x['iterations']})"
+                     + (" ¹ |" if x.get("omega_c") not in (None, 0.05) else " |"))
+    smooth = sorted({x["omega_c"] for x in r["rungs"] if x.get("omega_c") not in (None, 0.05)})
+    if smooth:
+        lines += ["", f"¹ Coulomb friction smoothed at ω_c = {', '.join(f'{w:g}' for w in smooth)} rad/s (the others: "
+                  "0.05): without the spring the shaft's Coulomb friction fits large, and its slope at zero speed "
+                  "with the default smoothing makes the replay too rough for the fit to converge."]
     lines += ["", f"Selection: the fewest fields within {r['tolerance']:.0%} of the best score, converged: "
               f"**{r['selected']}** ({', '.join(r['selected_fields'])}), the default `--fit` of `ripjax identify`.", ""]
     lines += ["What the models still lack: the correlation of the signed held-out errors (predicted − measured) "

@@ -444,6 +444,7 @@ def test_ladder_committed_selection_is_the_default_fit():
     assert not r["quick"] and len(r["train"]) == 80 and len(r["heldout"]) == 20
     assert not set(r["train"]) & set(r["heldout"])
     chosen = [x for x in r["rungs"] if x["name"] == r["selected"]][0]
+    assert all(x["converged"] for x in r["rungs"]), [x["name"] for x in r["rungs"] if not x["converged"]]
     assert tuple(r["selected_fields"]) == tuple(DEFAULT_FIT) == tuple(chosen["fields"])
     assert chosen["converged"] and chosen["score"] <= 0.85
     best = min(x["score"] for x in r["rungs"])
@@ -578,7 +579,7 @@ def test_units_committed_fits_converged_and_the_dist_preset_is_theirs():
 
     r = json.loads((ROOT / "docs/results/identify_units.json").read_text())
     assert not r["quick"] and len(r["train_openloop"]) == 80 and len(r["swingup"]) == 3
-    for fit in (*r["units"].values(), r["joint"]):
+    for fit in (*r["units"].values(), r["joint"], r["joint_shared_spring"], *(x["fit"] for x in r["preset_fit"]["scan"])):
         assert fit["converged"], fit["stopped"]
     assert dist_preset_text("qube2-units") == r["dist_toml"] == identify_units.dist_toml(r["units"])
     d = dist_preset("qube2-units").resolve(ripjax.preset("qube2")).dists
