@@ -7,9 +7,11 @@ and the learned policies whose files are committed (:data:`POLICIES`; a row is l
 said so, where its loop does not exist in this checkout).
 
 Nominal columns, one rollout on the preset from 0.05 rad off hanging, 5 s, plant step 1 ms:
-the swing-up time (the stabilizer engaged for 1 s, :class:`ripjax.engine.Metrics`) and its
-ratio to the minimum time of ``docs/results/trajopt_min_time.json`` (the least time a
-voltage within the limit brings the pendulum upright at rest), the voltage energy
+the swing-up time (the loop's hand-over: the stabilizer engaged for 1 s,
+:class:`ripjax.engine.Metrics`), the time the pendulum is upright for good (inside the 4
+degree band from then on) and its ratio to the minimum time of
+``docs/results/trajopt_min_time.json`` (the least time a voltage within the limit brings the
+pendulum upright at rest), the voltage energy
 ``int V^2 dt`` [V^2 s], ``max |V|`` [V], and the voltage's total variation
 ``sum |V_k - V_(k-1)|`` over the controller samples [V] (smoothness: chatter scores high).
 
@@ -109,7 +111,8 @@ def nominal(loop, p) -> dict:
     m = res.metrics
     u = np.asarray(res.trajectory.u, np.float64)
     t_up = float(m.swingup_time)
-    return dict(success=bool(m.success), swingup_time=t_up if math.isfinite(t_up) else None,
+    settled = float(m.t_last_out) if bool(m.success) else None  # into the 4 degree band for good
+    return dict(success=bool(m.success), swingup_time=t_up if math.isfinite(t_up) else None, settled_time=settled,
                 u_energy=float(m.u_energy), u_max=float(m.u_max), u_tv=float(np.sum(np.abs(np.diff(u)))))  # fmt: skip
 
 
@@ -125,10 +128,6 @@ def run(*, presets=PRESETS, loops=LOOPS, axes=AXES, n: int = N, policies: bool =
         p = ripjax.preset(preset)
         rows = []
         for label, name, cfg in rows_for(preset, loops, policies):
-            if (preset, label) in kept:
-                rows.append(kept[(preset, label)])
-                print(f"{preset} {label}: kept from the earlier run", flush=True)
-                continue
             t0 = time.perf_counter()
             try:
                 loop = build(name, p, cfg, preset_name=preset)
@@ -136,14 +135,18 @@ def run(*, presets=PRESETS, loops=LOOPS, axes=AXES, n: int = N, policies: bool =
                 out["left_out"].append(f"{preset} {label}: {e}")
                 continue
             row = dict(label=label, loop=name, ctrl_dt=loop.ctrl_dt, nominal=nominal(loop, p), axes={})
-            su = row["nominal"]["swingup_time"]
-            row["nominal"]["ratio_to_min_time"] = su / t_min[preset] if su is not None else None
-            for axis in axes:
+            st = row["nominal"]["settled_time"]
+            row["nominal"]["ratio_to_min_time"] = st / t_min[preset] if st is not None else None
+            if (preset, label) in kept:  # its sweeps (the costly part) from the earlier run
+                row["axes"] = kept[(preset, label)]["axes"]
+                print(f"{preset} {label}: sweeps kept from the earlier run", flush=True)
+            for axis in (a for a in axes if a not in row["axes"]):
                 s = run_sweep(loop, p, axis_dist(axis, preset, p), n=n, seed=SEED, duration=DURATION, dt=DT, plot=False)
                 row["axes"][axis] = dict(success=s["success"], accepted=s["accepted"], rate=s["success_rate"],
                                          wilson95=list(s["success_wilson95"]), diverged=s["diverged"])  # fmt: skip
             row["wall_s"] = time.perf_counter() - t0
-            print(f"{preset} {label}: swing-up {su} s, " + ", ".join(
+            su = row["nominal"]["swingup_time"]
+            print(f"{preset} {label}: swing-up {su} s, settled {st} s, " + ", ".join(
                 f"{a} {row['axes'][a]['rate']:.0%}" for a in axes) + f" ({row['wall_s']:.0f} s)", flush=True)
             rows.append(row)
         out["presets"][preset] = dict(min_time=t_min[preset], rows=rows)
@@ -159,20 +162,26 @@ def table(r: dict) -> str:
     axes = r["axes"]
     lines = ["# Controller leaderboard (`experiments/leaderboard.py`)", "",
              "Every swing-up loop with its committed settings (no per-axis tuning), on each preset. Nominal: one "
-             f"rollout from 0.05 rad off hanging, {r['duration']:g} s; the swing-up time against the minimum time "
-             "of `ripjax trajopt` (`results/trajopt_min_time.md`), the voltage energy ∫V² dt, max |V| and the "
-             "voltage's total variation Σ|ΔV| (smoothness). Robustness: the success rate of "
+             f"rollout from 0.05 rad off hanging, {r['duration']:g} s: the swing-up time (the loop's own hand-over: "
+             "the stabilizer, or the policy's or MPC's balance mode, engaged for 1 s: it can come before the "
+             "pendulum is upright), the time it is upright for good (inside 4° of upright from then on) and its "
+             "ratio to the minimum time to upright at rest of `ripjax trajopt` (`results/trajopt_min_time.md`; the "
+             "band is entered before the pendulum is at rest, so a ratio a little under 1 is not a contradiction), "
+             "the voltage energy ∫V² dt, max |V| and the voltage's total variation Σ|ΔV| (smoothness). The PD and "
+             "EBPD swing-ups run with their defaults (the thesis's gains), which do not swing these presets up; "
+             "their tuned variants (`ripjax tune`) are not rows here. Robustness: the success rate of "
              f"{r['n']} cases per axis, one axis at a time, with Wilson 95 % intervals (the axes: "
              "`experiments/leaderboard.py`'s docstring).", ""]
     for preset, pr in r["presets"].items():
         lines += [f"## `{preset}` (minimum swing-up time {pr['min_time']:.3f} s)", "",
-                  "| controller | swing-up [s] | × min time | ∫V² dt [V² s] | max \\|V\\| [V] | Σ\\|ΔV\\| [V] | "
-                  + " | ".join(axes) + " |", "|---|" + "---|" * (5 + len(axes))]
+                  "| controller | swing-up [s] | upright [s] | × min time | ∫V² dt [V² s] | max \\|V\\| [V] | "
+                  "Σ\\|ΔV\\| [V] | " + " | ".join(axes) + " |", "|---|" + "---|" * (6 + len(axes))]
         for x in pr["rows"]:
             nm = x["nominal"]
             su = f"{nm['swingup_time']:.3f}" if nm["swingup_time"] is not None else "none"
+            up = f"{nm['settled_time']:.3f}" if nm["settled_time"] is not None else "none"
             ratio = f"{nm['ratio_to_min_time']:.2f}" if nm["ratio_to_min_time"] is not None else "—"
-            lines.append(f"| {x['label']} | {su} | {ratio} | {nm['u_energy']:.1f} | {nm['u_max']:.2f} | {nm['u_tv']:.1f} | "
+            lines.append(f"| {x['label']} | {su} | {up} | {ratio} | {nm['u_energy']:.1f} | {nm['u_max']:.2f} | {nm['u_tv']:.1f} | "
                          + " | ".join(_pct(x["axes"][a]) for a in axes) + " |")
         lines.append("")
     if r["left_out"]:

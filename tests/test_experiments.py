@@ -51,6 +51,7 @@ QUICK = {
     "thesis_errata_compare": ["thesis_errata_side_by_side.md"],
     "realdata_summary": ["realdata_summary.json"],
     "identify_robust": ["identify_robust_quick.json"],
+    "leaderboard": ["leaderboard_quick.json", "leaderboard_quick.md"],
 }
 # quick runs that live with the tests of their subject
 ELSEWHERE = {
