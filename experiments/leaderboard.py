@@ -19,6 +19,8 @@ Robustness columns: the success rate (swing-up and in the band over the last sec
 sweeps' criterion) of ``N`` sampled cases per axis, with its Wilson 95 % interval, one axis
 at a time (the start ``alpha ~ U(-0.1, 0.1)`` rad everywhere):
 
+- ``posterior``: the plant drawn from the identified preset's own posterior
+  (``docs/results/identify_units_qube2_posterior.toml``; ``qube2`` only);
 - ``model``: the plant drawn from the unit-to-unit spread of two real QUBE-Servo 2 units
   (``--dist-preset qube2-units``) on ``qube2``; on ``rotpen`` (no identified posterior) the
   masses and lengths within +-10 % and the dampings within +-20 %;
@@ -61,7 +63,8 @@ LOOPS = ("energy+lqg", "energy+l1-lqg", "pd+lqg", "ebpd+lqg", "ebpd+l1-lqg", "mp
 POLICIES = (("policy (ES)", "qube2", "docs/results/rl_es_swingup_qube2_policy.npz"),
             ("policy (ES)", "rotpen", "docs/results/rl_es_swingup_policy.npz"),
             ("policy (PPO)", "qube2", "docs/results/rl_ppo_qube2_policy.npz"))  # fmt: skip
-AXES = ("model", "noise", "delay", "torque", "vmax")
+AXES = ("posterior", "model", "noise", "delay", "torque", "vmax")
+POSTERIOR = ROOT / "docs" / "results" / "identify_units_qube2_posterior.toml"  # qube2's own fit's posterior
 N, N_QUICK = 200, 16
 QUICK = dict(presets=("qube2",), loops=("energy+lqg", "ebpd+lqg"), axes=("noise", "vmax"), n=N_QUICK, policies=False)
 DURATION, DT, SEED = 5.0, 1e-3, 0
@@ -82,6 +85,8 @@ def axis_dist(axis: str, preset: str, p):
     import tomllib
 
     start = '\n[x0]\nalpha = { dist = "uniform", low = -0.1, high = 0.1 }\n'
+    if axis == "posterior":  # the identified preset's posterior: qube2 only
+        return parse_dist(tomllib.loads(POSTERIOR.read_text() + start)) if preset == "qube2" else None
     if axis == "model":
         return dist_preset("qube2-units") if preset == "qube2" else parse_dist(tomllib.loads(ROTPEN_MODEL + start))
     text = {
@@ -122,7 +127,7 @@ def run(*, presets=PRESETS, loops=LOOPS, axes=AXES, n: int = N, policies: bool =
     that a new controller's row does not recompute the others."""
     t_min = {k: v["T"] for k, v in committed("trajopt_min_time")["presets"].items()}
     out: dict = {"n": n, "duration": DURATION, "dt": DT, "seed": SEED, "axes": list(axes), "presets": {}, "left_out": []}
-    same = keep is not None and all(keep.get(k) == out[k] for k in ("n", "duration", "dt", "seed", "axes"))
+    same = keep is not None and all(keep.get(k) == out[k] for k in ("n", "duration", "dt", "seed"))
     kept = {(pr, x["label"]): x for pr, v in (keep or {}).get("presets", {}).items() for x in v["rows"]} if same else {}
     for preset in presets:
         p = ripjax.preset(preset)
@@ -140,20 +145,27 @@ def run(*, presets=PRESETS, loops=LOOPS, axes=AXES, n: int = N, policies: bool =
             if (preset, label) in kept:  # its sweeps (the costly part) from the earlier run
                 row["axes"] = kept[(preset, label)]["axes"]
                 print(f"{preset} {label}: sweeps kept from the earlier run", flush=True)
+            row["axes"] = {a: v for a, v in row["axes"].items() if a in axes}
             for axis in (a for a in axes if a not in row["axes"]):
-                s = run_sweep(loop, p, axis_dist(axis, preset, p), n=n, seed=SEED, duration=DURATION, dt=DT, plot=False)
+                dist = axis_dist(axis, preset, p)
+                if dist is None:  # not defined on this preset
+                    row["axes"][axis] = None
+                    continue
+                s = run_sweep(loop, p, dist, n=n, seed=SEED, duration=DURATION, dt=DT, plot=False)
                 row["axes"][axis] = dict(success=s["success"], accepted=s["accepted"], rate=s["success_rate"],
                                          wilson95=list(s["success_wilson95"]), diverged=s["diverged"])  # fmt: skip
             row["wall_s"] = time.perf_counter() - t0
             su = row["nominal"]["swingup_time"]
             print(f"{preset} {label}: swing-up {su} s, settled {st} s, " + ", ".join(
-                f"{a} {row['axes'][a]['rate']:.0%}" for a in axes) + f" ({row['wall_s']:.0f} s)", flush=True)
+                f"{a} {row['axes'][a]['rate']:.0%}" for a in axes if row["axes"][a]) + f" ({row['wall_s']:.0f} s)", flush=True)
             rows.append(row)
         out["presets"][preset] = dict(min_time=t_min[preset], rows=rows)
     return out
 
 
-def _pct(a: dict) -> str:
+def _pct(a: dict | None) -> str:
+    if a is None:
+        return "—"
     lo, hi = a["wilson95"]
     return f"{a['rate']:.0%} [{lo:.0%}, {hi:.0%}]"
 
@@ -201,9 +213,10 @@ def figure(r: dict, path: Path) -> None:
     for ax, (preset, pr) in zip(axs[0], r["presets"].items()):
         w = 0.8 / max(len(pr["rows"]), 1)
         for i, x in enumerate(pr["rows"]):
-            rate = np.array([x["axes"][a]["rate"] for a in axes])
-            lo = rate - np.array([x["axes"][a]["wilson95"][0] for a in axes])
-            hi = np.array([x["axes"][a]["wilson95"][1] for a in axes]) - rate
+            ax_ = [x["axes"][a] or {"rate": np.nan, "wilson95": [np.nan, np.nan]} for a in axes]
+            rate = np.array([a["rate"] for a in ax_])
+            lo = rate - np.array([a["wilson95"][0] for a in ax_])
+            hi = np.array([a["wilson95"][1] for a in ax_]) - rate
             ax.bar(np.arange(len(axes)) + i * w, rate, w, yerr=[lo, hi], capsize=2, label=x["label"])
         ax.set_xticks(np.arange(len(axes)) + 0.4 - w / 2, axes)
         ax.set_ylim(0, 1.05)
@@ -256,7 +269,11 @@ def check_quick(r: dict) -> int:
                 continue
             bad += differences(x["nominal"], ref[x["label"]]["nominal"], path=f"{preset}/{x['label']}/nominal")
             for a, v in x["axes"].items():
-                c = ref[x["label"]]["axes"][a]
+                c = ref[x["label"]]["axes"].get(a)
+                if v is None or c is None:
+                    if (v is None) != (c is None):
+                        bad.append(f"{preset}/{x['label']}/{a}: defined in one run only")
+                    continue
                 if not v["success"] <= c["success"] <= v["success"] + (c["accepted"] - v["accepted"]):
                     bad.append(f"{preset}/{x['label']}/{a}: {v['success']} of the first {v['accepted']} succeed, "
                                f"the committed {c['success']} of {c['accepted']} cannot hold them")

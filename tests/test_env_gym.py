@@ -97,6 +97,11 @@ def test_seeding_is_reproducible_and_keys_differ():
         e.step(np.array([np.nan]))
 
 
+def _plant_array(plant):
+    """The physical fields of a (batch of) plant(s) as one array, in field order."""
+    return np.asarray([np.asarray(getattr(plant, f)) for f in ripjax.params.FIELDS])
+
+
 def _episodes(env, seed, n_ep=4, n_step=3):
     """Plants and observations of ``n_ep`` episodes after ``reset(seed=seed)``."""
     out = []
@@ -104,7 +109,7 @@ def _episodes(env, seed, n_ep=4, n_step=3):
         obs, _ = env.reset(seed=seed if e == 0 else None)
         obs = [obs] + [env.step(np.array([3.0]))[0] for _ in range(n_step)]
         prm = env.unwrapped._params
-        out.append((np.asarray(prm.plant), np.asarray(prm.sensor.noise_std), np.stack(obs)))
+        out.append((_plant_array(prm.plant), np.asarray(prm.sensor.noise_std), np.stack(obs)))
     return out
 
 
@@ -118,7 +123,7 @@ def test_reset_seed_repeats_plants_and_observations_for_every_distribution_kind(
         np.testing.assert_array_equal(pa, pb)
         np.testing.assert_array_equal(na, nb)
         np.testing.assert_array_equal(oa, ob)
-    fields = ripjax.PlantParams._fields
+    fields = ripjax.params.FIELDS
     drawn = [fields.index(f) for f in ("m_p", "l_p", "m_a", "l_a", "R_m", "b_p", "c_a")]
     assert all(len({ep[0][i] for ep in a}) == 4 for i in drawn)  # a new draw every episode
     assert [ep[0][fields.index("K_g")] for ep in a] == pytest.approx([0.9, 1.0, 1.1, 0.9])  # cell e mod 3
@@ -132,7 +137,7 @@ def test_vector_reset_seed_is_reproducible(all_kinds):
     for _ in range(2):
         obs, _ = venv.reset(seed=11)
         obs = [obs] + [venv.step(np.full((3, 1), 3.0))[0] for _ in range(3)]
-        runs.append((np.asarray(venv._params.plant), np.stack(obs)))
+        runs.append((_plant_array(venv._params.plant), np.stack(obs)))
     np.testing.assert_array_equal(runs[0][0], runs[1][0])
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
     with pytest.raises(ValueError, match="one per env"):
