@@ -1,6 +1,6 @@
 """The ``ripjax`` command line.
 
-``ripjax SUBCOMMAND --help`` for each: params, model, simulate, viz, sweep, tune, identify, export, trajopt.
+``ripjax SUBCOMMAND --help`` for each: params, model, simulate, viz, sweep, tune, identify, export, trajopt, train.
 
 One module per subcommand (``ripjax/cli/params.py``, ``model.py``, ...), each with
 ``add_parser(subparsers)`` and ``run(args) -> int``, importing only :mod:`ripjax.cli._common`
@@ -22,11 +22,11 @@ from ._common import Parser, run_reporting_errors
 
 __all__ = ["main"]
 
-SUBCOMMANDS = ("params", "model", "simulate", "viz", "sweep", "tune", "identify", "export", "trajopt")  # modules here, in ``ripjax --help`` order
+SUBCOMMANDS = ("params", "model", "simulate", "viz", "sweep", "tune", "identify", "export", "trajopt", "train")  # modules here, in ``ripjax --help`` order
 
 # subcommands that compile JAX programs: the process turns on the persistent compilation
 # cache (ripjax.compile_cache) before running one (tune also unless --no-cache, in-process too)
-COMPILING = ("model", "simulate", "viz", "sweep", "identify", "export", "trajopt")
+COMPILING = ("model", "simulate", "viz", "sweep", "identify", "export", "trajopt", "train")
 
 
 _NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|nan)$", re.IGNORECASE)

@@ -39,10 +39,11 @@ lags one sample (the agent at sample ``k`` sees the measurement of ``k - 1``).
 
 .. math:: r = (1 - c_b)\,\tfrac12 (1 - \cos\alpha) + c_b\,e^{-(e_\alpha / \beta)^2}
           - c_\theta (\theta/\theta_{lim})^2 - c_u (V/V_{max})^2 - c_\omega (\dot\alpha/\omega_{ref})^2
+          - c_{du} ((V_k - V_{k-1})/V_{max})^2
 
 with ``e_alpha = wrap(alpha - pi)`` (1 upright and still, 0 hanging; ``V`` the applied
 voltage; defaults ``c_b = 0.5``, ``beta = 0.1`` rad, ``c_theta = 0.1``, ``c_u = 0.05``,
-``c_omega = 0.05``, ``omega_ref = 10`` rad/s; why these terms: ``docs/rl.md``).
+``c_omega = 0.05``, ``omega_ref = 10`` rad/s, ``c_du = 0`` (the voltage-rate penalty, off); why these terms: ``docs/rl.md``).
 
 **Termination**: ``|theta| > theta_limit`` (default 135 deg, inside the 138 deg that real
 QUBE-Servo 2 logs reach; no documented end stop: ``docs/rl.md``), the rollout's
@@ -100,9 +101,12 @@ class EnvConfig:
     noise (``EnvParams.sensor.noise_std``; off: quantization only, and no random draw per
     step, which is most of a noiseless step's cost); theta_limit: arm-angle termination [rad];
     fall_angle: the balance task's termination [rad] from upright; c_theta, c_u, c_omega:
-    reward weights, omega_ref: the reward's pendulum-rate scale [rad/s]; c_band, band:
+    reward weights, omega_ref: the reward's pendulum-rate scale [rad/s]; c_du: the weight of
+    the voltage-rate penalty ``c_du ((V_k - V_{k-1})/V_max)^2`` (0: none); c_band, band:
     the weight and width [rad] of the reward's narrow upright term; init_alpha: swing-up start, ``|alpha| <=`` this [rad]; init_tilt: balance
-    start, ``|tilt| <=`` this [rad]; upright_tol, success_window: the success criterion
+    start, ``|tilt| <=`` this [rad]; init_random: the fraction of swing-up starts drawn at a
+    pendulum angle uniform over the circle (at rest) instead of hanging (a training
+    curriculum: those episodes begin near upright too; 0: none); upright_tol, success_window: the success criterion
     (the rollout's defaults).
     """
 
@@ -120,10 +124,12 @@ class EnvConfig:
     c_u: float = 0.05
     c_omega: float = 0.05
     omega_ref: float = 10.0
+    c_du: float = 0.0
     c_band: float = 0.5
     band: float = 0.1
     init_alpha: float = 0.1
     init_tilt: float = THESIS_TILT
+    init_random: float = 0.0
     upright_tol: float = _ROLLOUT.upright_tol
     success_window: float = _ROLLOUT.success_window
 
@@ -141,12 +147,14 @@ class EnvConfig:
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 bad(f, "must be an integer >= 1", v)
-        for f in ("vel_cutoff_hz", "c_theta", "c_u", "c_omega", "c_band", "init_alpha", "init_tilt", "success_window"):
+        for f in ("vel_cutoff_hz", "c_theta", "c_u", "c_omega", "c_du", "c_band", "init_alpha", "init_tilt", "success_window"):
             v = getattr(self, f)
             if not (np.isfinite(v) and v >= 0):
                 bad(f, "must be a finite number >= 0", v)
         if self.c_band > 1:
             bad("c_band", "must be in [0, 1]", self.c_band)
+        if not 0 <= self.init_random <= 1:
+            bad("init_random", "must be in [0, 1]", self.init_random)
         for f in ("theta_limit", "fall_angle", "upright_tol", "omega_ref", "band"):
             v = getattr(self, f)
             if not v > 0:
@@ -242,6 +250,8 @@ class FurutaEnv:
         r = jax.random.uniform(key, (2,), dtype)
         if c.task == "swingup":
             a = c.init_alpha * (2.0 * r[0] - 1.0)
+            if c.init_random > 0:  # r[1] is unused by the hanging start: it picks the kind of start
+                a = jnp.where(r[1] < c.init_random, 2.0 * jnp.pi * (r[0] - 0.5), a)
         else:
             tilt = c.init_tilt * r[0]
             a = jnp.pi + jnp.where(r[1] < 0.5, tilt, -tilt)
@@ -330,6 +340,8 @@ class FurutaEnv:
         reward = ((1.0 - c.c_band) * 0.5 * (1.0 - sincos(xs[2])[1]) + c.c_band * jnp.exp(-((e_al / c.band) ** 2))
                   - c.c_theta * (xs[0] / c.theta_limit) ** 2 - c.c_u * (u / p.V_max) ** 2
                   - c.c_omega * (xs[3] / c.omega_ref) ** 2)  # fmt: skip
+        if c.c_du > 0:  # the voltage-rate penalty (smooth voltage); u_prev: the last sample's applied voltage
+            reward = reward - c.c_du * ((u - state.u_prev) / p.V_max) ** 2
         terminated = num_bad | state.done | (jnp.abs(xs[0]) > c.theta_limit)
         if c.task == "balance":
             terminated = terminated | (jnp.abs(e_al) > c.fall_angle)

@@ -1,0 +1,116 @@
+"""PPO on the JAX env (ripjax.env.ppo), ``ripjax train``, and the committed qube2 policy.
+
+- a tiny PPO run is bitwise reproducible with its seed and differs with another;
+- learning can fail: on the balance task a few updates raise the deterministic policy's
+  return above the initial policy's on the same plants and starts;
+- ``ripjax train`` writes its files, the loop config runs in ``simulate``/``export``, a
+  second run into the same folder is refused in one line (exit 2);
+- the experiment's quick mode re-scores the committed policy and reproduces the committed
+  quick-size numbers (``experiments/rl_ppo_qube2.py --quick``).
+"""
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from ripjax.env import FurutaEnv
+from ripjax.env.ppo import PPOConfig, evaluate_policy, train_ppo
+from ripjax.env.recipe import recipe_env_config, training_bank
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = dict(num_envs=16, num_steps=16, num_updates=2, epochs=1, minibatches=2, chunk=1, hidden=(8, 8),
+            critic_hidden=(8, 8))  # fmt: skip
+
+
+def _env(task="balance", steps=50):
+    env = FurutaEnv(recipe_env_config(task, max_steps=steps))
+    return env, training_bank(env, "qube2", ["qube2-units"], n=32, seed=0)
+
+
+def _leaves(p):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(p.layers)]
+
+
+def test_tiny_ppo_is_bitwise_reproducible_and_seeded():
+    env, bank = _env()
+    a = train_ppo(env, bank, PPOConfig(seed=0, **TINY))
+    b = train_ppo(env, bank, PPOConfig(seed=0, **TINY))
+    c = train_ppo(env, bank, PPOConfig(seed=1, **TINY))
+    assert all(np.array_equal(x, y) for x, y in zip(_leaves(a.params), _leaves(b.params)))
+    assert a.history == b.history
+    assert not all(np.array_equal(x, y) for x, y in zip(_leaves(a.params), _leaves(c.params)))
+    assert a.env_steps == 2 * 16 * 16 and len(a.history["return"]) == 2
+
+
+def test_ppo_config_refuses_bad_settings():
+    with pytest.raises(ValueError, match="multiple of minibatches"):
+        PPOConfig(num_envs=3, num_steps=3, minibatches=2)
+    with pytest.raises(ValueError, match="gamma"):
+        PPOConfig(gamma=1.5)
+
+
+@pytest.mark.slow
+def test_ppo_learns_to_balance():
+    """The deterministic policy after 30 updates balances better than the initial one
+    (same plants, same starts): a check that fails when the gradient has the wrong sign or
+    the advantages are misaligned."""
+    env, bank = _env("balance", steps=100)
+    cfg = PPOConfig(num_envs=64, num_steps=32, num_updates=30, epochs=2, minibatches=2, chunk=30, hidden=(16, 16),
+                    critic_hidden=(32, 32), lr=1e-3, seed=0)  # fmt: skip
+    key = jax.random.key(5)
+    r0 = train_ppo(env, bank, cfg._replace(num_updates=1) if hasattr(cfg, "_replace") else
+                   PPOConfig(**{**cfg.__dict__, "num_updates": 1, "chunk": 1, "lr": 1e-12}))  # fmt: skip
+    r1 = train_ppo(env, bank, cfg)
+    ret0, _, _ = evaluate_policy(env, r0.params.layers, float(r0.params.v_scale), bank, key, 32)
+    ret1, succ1, _ = evaluate_policy(env, r1.params.layers, float(r1.params.v_scale), bank, key, 32)
+    assert float(ret1) > float(ret0) + 5.0, (float(ret0), float(ret1))
+
+
+def _load_experiment():
+    spec = importlib.util.spec_from_file_location("rl_ppo_qube2", ROOT / "experiments" / "rl_ppo_qube2.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["rl_ppo_qube2"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.slow
+def test_train_cli_writes_a_loop_and_refuses_to_overwrite(tmp_path, capsys, monkeypatch):
+    from ripjax.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "run"
+    argv = ["train", "--algo", "ppo", "--task", "balance", "--preset", "qube2", "--dist", "qube2-units", "--out", str(out),
+            "--updates", "2", "--envs", "16", "--steps", "16", "--chunk", "1", "--bank", "16", "--duration", "0.1"]  # fmt: skip
+    assert main(argv) == 0
+    for f in ("policy.npz", "loop.toml", "curve.json", "curve.png", "policy.rrd", "result.json"):
+        assert (out / f).stat().st_size > 0, f
+    assert not [p.name for p in out.iterdir() if ".part" in p.name]
+    res = json.loads((out / "result.json").read_text())
+    assert res["env_steps"] == 2 * 16 * 16 and res["env_steps_per_s"] > 0
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "is not empty" in err and "--overwrite" in err
+    # the loop config runs where a loop config runs
+    assert main(["simulate", "--config", str(out / "loop.toml"), "--controller", "policy", "--preset", "qube2",
+                 "--duration", "0.2", "--json"]) == 0  # fmt: skip
+    assert main(["export", str(out / "loop.toml"), "--controller", "policy", "--preset", "qube2", "--lang", "python",
+                 "--out", str(tmp_path / "exp")]) == 0  # fmt: skip
+    capsys.readouterr()
+    assert main(["train", "--dist", "nonexistent.toml", "--out", str(tmp_path / "r2")]) == 2
+    assert capsys.readouterr().err.startswith("ripjax: error: --dist")
+
+
+@pytest.mark.slow
+def test_quick_mode_rescores_the_committed_policy(tmp_path, capsys):
+    mod = _load_experiment()
+    rc = mod.main(["--quick", "--out", str(tmp_path)])
+    text = capsys.readouterr().out
+    assert rc == 0, text[-2000:]
+    assert "reproduces" in text
