@@ -180,8 +180,9 @@ def main(argv=None) -> int:
         save_policy(policy_file, params, cfg)
         rel = policy_file.resolve().relative_to(ROOT).as_posix() if policy_file.resolve().is_relative_to(ROOT) else str(policy_file)
         (out / f"{NAME}_loop.toml").write_text(
-            f'# ripjax simulate --config {rel.replace("_policy.npz", "_loop.toml")} (from the repository root); ripjax sweep --config ...;\n'
-            f"# ripjax export ... --controller policy\n[run]\ncontroller = \"policy\"\npreset = \"{PRESET}\"\n\n"
+            f'# ripjax simulate --config {rel.replace("_policy.npz", "_loop.toml")} (from the repository root);\n'
+            f"# ripjax sweep --config ... --controller policy --dist-preset {DIST} --n 1000 --seed {SEED_SWEEP}; ripjax export ... --controller policy\n"
+            f"[run]\ncontroller = \"policy\"\npreset = \"{PRESET}\"\n\n"
             f"[timing]\nctrl_dt = {cfg.ctrl_dt!r}\n\n[policy]\nfile = \"{rel}\"\n\n"
             f"[sensor]\ncounts_per_rev = {COUNTS!r}\nnoise_std = [0.0, 0.0]\n")  # fmt: skip
         res["training"] = info

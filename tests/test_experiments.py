@@ -62,6 +62,7 @@ ELSEWHERE = {
     "tune_lqr_robust": "tests/test_tune_lqr_robust.py",
     "bench_env": "tests/test_env_experiments.py",
     "rl_es_swingup": "tests/test_env_experiments.py",
+    "rl_ppo_qube2": "tests/test_train_ppo.py (quick mode: the committed policy re-scored on the first 64 plants)",
     "bench_riccati": "tests/test_riccati.py",
     "trajopt_min_time": "tests/test_trajopt.py (quick mode: rotpen against the committed numbers)",
     "compare_tuners": "tests/test_compare_tuners.py (problem (a) quick, the committed (a) GA seed 0 and targets)",

@@ -7,7 +7,7 @@ it as a loop that ``ripjax simulate``, ``sweep`` and ``export`` run.
 
 ``--out DIR`` (a new or empty folder; ``--overwrite`` replaces a finished run) gets
 ``policy.npz`` (:func:`ripjax.env.policy.save_policy`), ``loop.toml`` (the loop
-configuration: ``ripjax simulate --config DIR/loop.toml``, ``ripjax sweep --config ...``,
+configuration: ``ripjax simulate --config DIR/loop.toml``, ``ripjax sweep --config ... --controller policy``,
 ``ripjax export DIR/loop.toml --controller policy``), ``curve.json`` and ``curve.png`` (the
 learning curve), ``policy.rrd`` (a Rerun recording of the trained policy on the nominal plant,
 from its task's start) and ``result.json`` (settings, timings, env steps per second). Every
@@ -54,6 +54,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="training plants drawn (default 4096)")  # fmt: skip
     p.add_argument("--duration", type=positive_float("--duration"), default=None, metavar="S",
                    help="episode length [s] (default 5 for swingup, 2 for balance)")  # fmt: skip
+    p.add_argument("--eval", type=int_at_least("--eval", 0), default=64, metavar="N",
+                   help="PPO: held-out plants of the deterministic evaluation after every chunk (default 64; 0: none)")
     p.add_argument("--no-recording", action="store_true", help="do not write policy.rrd")
     p.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
     p.set_defaults(func=run)
@@ -77,8 +79,8 @@ def _xla_defaults() -> None:
 
 def _loop_toml(policy_file: str, ctrl_dt: float, preset: str | None, counts: float) -> str:
     run = f'[run]\ncontroller = "policy"\n' + (f'preset = "{preset}"\n' if preset else "")
-    return (f"# the trained policy as a closed loop: ripjax simulate --config THIS, ripjax sweep --config THIS,\n"
-            f"# ripjax export THIS --controller policy ...\n{run}\n[timing]\nctrl_dt = {ctrl_dt!r}\n\n"
+    return (f"# the trained policy as a closed loop: ripjax simulate --config THIS,\n"
+            f"# ripjax sweep --config THIS --controller policy --dist-preset ..., ripjax export THIS --controller policy ...\n{run}\n[timing]\nctrl_dt = {ctrl_dt!r}\n\n"
             f'[policy]\nfile = "{policy_file}"   # relative to the working directory\n\n'
             f"[sensor]\ncounts_per_rev = {counts!r}   # the encoders it was trained with\nnoise_std = [0.0, 0.0]\n")  # fmt: skip
 
@@ -137,8 +139,8 @@ def run(args) -> int:
                     f"episode return {m['return']:8.2f}  success {m['success']:.2f}  eval success "
                     f"{m.get('eval_success', float('nan')):.2f}  std {m['std']:.3f}")  # fmt: skip
 
-            eval_bank = training_bank(env, p, dists, n=64, seed=args.seed + 1_000_003)
-            tr = train_ppo(env, bank, pc, eval_bank=eval_bank, eval_episodes=64, progress_fn=progress)
+            eval_bank = training_bank(env, p, dists, n=args.eval, seed=args.seed + 1_000_003) if args.eval else None
+            tr = train_ppo(env, bank, pc, eval_bank=eval_bank, eval_episodes=args.eval, progress_fn=progress)
             pol, hist, wall, compile_s, steps = tr.params, tr.history, tr.wall_s, tr.compile_s, tr.env_steps
             settings = config_fields(pc)
             x_key, curves = "update", {"episode return (training)": hist["return"]}

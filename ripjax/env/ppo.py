@@ -121,6 +121,7 @@ class PPOResult(NamedTuple):
     wall_s: float  # training wall time, compilation included [s]
     compile_s: float  # of which compiling the first chunk [s]
     env_steps: int  # env steps simulated in training
+    initial_params: MlpParams  # the deterministic policy before training (the same seed's initialization)
 
 
 def _glorot(key, sizes, last_scale, dtype):
@@ -389,6 +390,7 @@ def train_ppo(env: FurutaEnv, bank: EnvParams, config: PPOConfig = PPOConfig(), 
         if progress_fn is not None:
             progress_fn(done_u, last | {"elapsed_s": time.perf_counter() - t0, "env_steps": done_u * cfg.steps_per_update})
     wall = time.perf_counter() - t0
-    params = MlpParams([(W.astype(jnp.float32), b.astype(jnp.float32)) for W, b in tr.actor], jnp.asarray(vs, jnp.float32))
-    return PPOResult(params=params, log_std=float(tr.log_std), history=hist, wall_s=wall, compile_s=compile_s,
-                     env_steps=cfg.num_updates * cfg.steps_per_update)  # fmt: skip
+    f32 = lambda layers: MlpParams([(W.astype(jnp.float32), b.astype(jnp.float32)) for W, b in layers],  # noqa: E731
+                                   jnp.asarray(vs, jnp.float32))
+    return PPOResult(params=f32(tr.actor), log_std=float(tr.log_std), history=hist, wall_s=wall, compile_s=compile_s,
+                     env_steps=cfg.num_updates * cfg.steps_per_update, initial_params=f32(actor0))  # fmt: skip

@@ -7,7 +7,9 @@ each task is trained on, the training distribution of plants and sensors, and PP
 at 50 Hz), Gaussian encoder noise drawn per plant, the voltage-rate penalty ``c_du`` against
 chatter, and the default 135 deg arm limit (a conservative limit inside the travel real
 units survive, ``docs/rl.md``). ``swingup``: 5 s episodes from hanging; ``balance``: 2 s from
-the thesis's tilt.
+the thesis's tilt. For the swing-up, 30 % of the training episodes start at a pendulum
+angle uniform over the circle (``init_random``): those that start near upright meet the
+balance early (a curriculum; its effect alone was not measured).
 
 **Training distribution** (:func:`training_bank`): ``n`` plants drawn from each of the given
 distributions in turn (for the identified ``qube2``: its posterior,
@@ -50,14 +52,16 @@ def recipe_env_config(task: str = "swingup", **overrides) -> EnvConfig:
       the :class:`~ripjax.env.core.EnvConfig`.
     """
     base = dict(task=task, ctrl_every=5, max_steps=1000 if task == "swingup" else 400, obs="sincos",
-                sensor_noise=True, delay=False, c_du=0.1)  # fmt: skip
+                sensor_noise=True, delay=False, c_du=0.3, vel_cutoff_hz=15.0,
+                init_random=0.3 if task == "swingup" else 0.0)  # fmt: skip
     return EnvConfig(**(base | overrides))
 
 
 def recipe_ppo_config(**overrides) -> PPOConfig:
     """PPO's settings of the recipe: 512 envs x 64 samples per update, 2 epochs of 4
-    minibatches, gamma 0.995 (a 1 s horizon at 5 ms), Adam 5e-4 annealed, a 64x64 actor
-    and critic.
+    minibatches, gamma 0.995 (a 1 s horizon at 5 ms), Adam 5e-4 annealed to 0 over 2000
+    updates, a 64x64 actor and critic, initial exploration std ``e^-1`` (pre-squash), rewards
+    scaled by 0.1 for the critic.
 
     Args:
       **overrides: PPOConfig fields to change.
@@ -65,8 +69,8 @@ def recipe_ppo_config(**overrides) -> PPOConfig:
     Returns:
       the :class:`~ripjax.env.ppo.PPOConfig`.
     """
-    base = dict(num_envs=512, num_steps=64, num_updates=600, epochs=2, minibatches=4, gamma=0.995, gae_lambda=0.95,
-                lr=5e-4, hidden=(64, 64), critic_hidden=(64, 64), chunk=25)  # fmt: skip
+    base = dict(num_envs=512, num_steps=64, num_updates=2000, epochs=2, minibatches=4, gamma=0.995, gae_lambda=0.95,
+                lr=5e-4, hidden=(64, 64), critic_hidden=(64, 64), log_std_init=-1.0, reward_scale=0.1, chunk=50)  # fmt: skip
     return PPOConfig(**(base | overrides))
 
 
