@@ -152,3 +152,12 @@ def test_quick_mode_rescores_the_committed_policy(tmp_path, capsys):
     text = capsys.readouterr().out
     assert rc == 0, text[-2000:]
     assert "reproduces" in text
+
+
+def test_docs_hold_the_committed_numbers():
+    """docs/rl.md's PPO table and training sentence are the committed run's (rendered by the script)."""
+    mod = _load_experiment()
+    res = json.loads((ROOT / "docs" / "results" / "rl_ppo_qube2.json").read_text())
+    text = (ROOT / "docs" / "rl.md").read_text()
+    assert mod.doc_table(res) in text
+    assert mod.doc_training(res) in text

@@ -43,13 +43,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace the files of a run already in --out")
     p.add_argument("--seed", type=int_at_least("--seed", 0), default=0, metavar="N")
     p.add_argument("--updates", type=int_at_least("--updates", 1), default=None, metavar="N",
-                   help="PPO updates (default 600) or ES generations (default 300)")  # fmt: skip
+                   help="PPO updates (default 2000) or ES generations (default 300)")  # fmt: skip
     p.add_argument("--envs", type=int_at_least("--envs", 1), default=None, metavar="N",
                    help="PPO: parallel envs (default 512); ES: population (default 128)")  # fmt: skip
     p.add_argument("--steps", type=int_at_least("--steps", 1), default=None, metavar="N",
                    help="PPO: samples per env and update (default 64)")  # fmt: skip
     p.add_argument("--chunk", type=int_at_least("--chunk", 1), default=None, metavar="N",
-                   help="updates (generations) per jitted call: one progress line each (default 25)")  # fmt: skip
+                   help="updates (generations) per jitted call: one progress line each (default: PPO 50, ES 20)")  # fmt: skip
     p.add_argument("--bank", type=int_at_least("--bank", 1), default=4096, metavar="N",
                    help="training plants drawn (default 4096)")  # fmt: skip
     p.add_argument("--duration", type=positive_float("--duration"), default=None, metavar="S",
