@@ -250,12 +250,12 @@ def test_refusals(plant, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("obs,delay", [("sincos", True), ("angles", False)])
-def test_policy_exports_match_jax(obs, delay, record, plant, tmp_path, capsys):
+@pytest.mark.parametrize("obs,delay,filt", [("sincos", True, 0.0), ("angles", False, 0.0), ("sincos", False, 20.0)])
+def test_policy_exports_match_jax(obs, delay, filt, record, plant, tmp_path, capsys):
     """A policy over the 10 s record's angles: the C, the Python, the MATLAB (under GNU Octave,
     where installed) and the ``ripjax export`` CLI's code give the JAX policy controller's
     voltages to 1e-9 (the record is energy+lqg's, so the policy sees a full swing; its
-    weights are bold enough that its output moves)."""
+    weights are bold enough that its output moves); with and without the voltage low-pass."""
     import jax
 
     from ripjax.cli import main
@@ -263,7 +263,7 @@ def test_policy_exports_match_jax(obs, delay, record, plant, tmp_path, capsys):
     from ripjax.env.policy import init_mlp, policy_closed_loop, save_policy
 
     _, rec = record
-    cfg = EnvConfig(obs=obs, delay=delay)
+    cfg = EnvConfig(obs=obs, delay=delay, action_filter_hz=filt)  # filt: the voltage low-pass (PPO recipe)
     pol = init_mlp(jax.random.key(5), obs, (8, 6), v_scale=plant.V_max, dtype=np.float64, out_scale=3.0)
     loop = policy_closed_loop(pol, cfg)
     u_ref = replay(loop.controller, loop.gains, rec, plant.V_max)

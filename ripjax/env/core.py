@@ -102,7 +102,10 @@ class EnvConfig:
     step, which is most of a noiseless step's cost); theta_limit: arm-angle termination [rad];
     fall_angle: the balance task's termination [rad] from upright; c_theta, c_u, c_omega:
     reward weights, omega_ref: the reward's pendulum-rate scale [rad/s]; c_du: the weight of
-    the voltage-rate penalty ``c_du ((V_k - V_{k-1})/V_max)^2`` (0: none); c_band, band:
+    the voltage-rate penalty ``c_du ((V_k - V_{k-1})/V_max)^2`` (0: none); action_filter_hz:
+    a first-order low-pass of cut-off ``f_u`` on the voltage, ``V_k = b V_{k-1} + (1 - b) clip(a_k)``,
+    ``b = exp(-2 pi f_u T)``, ``V_{-1} = 0`` (0: none; part of the policy: its controller and
+    export apply it too); c_band, band:
     the weight and width [rad] of the reward's narrow upright term; init_alpha: swing-up start, ``|alpha| <=`` this [rad]; init_tilt: balance
     start, ``|tilt| <=`` this [rad]; init_random: the fraction of swing-up starts drawn at a
     pendulum angle uniform over the circle (at rest) instead of hanging (a training
@@ -125,6 +128,7 @@ class EnvConfig:
     c_omega: float = 0.05
     omega_ref: float = 10.0
     c_du: float = 0.0
+    action_filter_hz: float = 0.0
     c_band: float = 0.5
     band: float = 0.1
     init_alpha: float = 0.1
@@ -147,7 +151,7 @@ class EnvConfig:
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 bad(f, "must be an integer >= 1", v)
-        for f in ("vel_cutoff_hz", "c_theta", "c_u", "c_omega", "c_du", "c_band", "init_alpha", "init_tilt", "success_window"):
+        for f in ("vel_cutoff_hz", "action_filter_hz", "c_theta", "c_u", "c_omega", "c_du", "c_band", "init_alpha", "init_tilt", "success_window"):
             v = getattr(self, f)
             if not (np.isfinite(v) and v >= 0):
                 bad(f, "must be a finite number >= 0", v)
@@ -311,6 +315,9 @@ class FurutaEnv:
         p = params.plant
         dtype = jnp.asarray(p.g).dtype
         u = jnp.clip(jnp.reshape(jnp.asarray(action, dtype), ()), -p.V_max, p.V_max)
+        if c.action_filter_hz > 0:  # the policy's own voltage low-pass (u_prev: the last applied voltage)
+            b = float(np.exp(-2.0 * np.pi * c.action_filter_hz * c.ctrl_dt))
+            u = b * state.u_prev + (1.0 - b) * u
         u = jnp.where(state.done, jnp.zeros((), dtype), u)
         xs = (state.theta, state.theta_dot, state.alpha, state.alpha_dot)
         zero = jnp.zeros((), dtype)

@@ -150,6 +150,7 @@ def policy_controller(config: EnvConfig, engage_angle: float = math.pi / 6) -> C
     ``ctrl_dt`` (``RolloutConfig(dt=config.dt, ctrl_every=config.ctrl_every)``)."""
     kind, T = config.obs, config.ctrl_dt
     a = float(np.exp(-2.0 * np.pi * config.vel_cutoff_hz * T)) if config.vel_cutoff_hz > 0 else 0.0
+    bf = float(np.exp(-2.0 * np.pi * config.action_filter_hz * T)) if config.action_filter_hz > 0 else None
 
     def features(y, w):
         if kind == "angles":
@@ -162,7 +163,7 @@ def policy_controller(config: EnvConfig, engage_angle: float = math.pi / 6) -> C
         dt = jnp.asarray(x0).dtype
         z2 = jnp.zeros(2, dt)
         return {"y": z2, "w": z2, "obs_prev": jnp.zeros(obs_size(kind), dt), "first": jnp.ones((), bool),
-                "mode": jnp.zeros((), jnp.int32)}  # fmt: skip
+                "mode": jnp.zeros((), jnp.int32), "u": jnp.zeros((), dt)}  # fmt: skip
 
     def step(gains, cs, obs, t):
         del t
@@ -176,9 +177,11 @@ def policy_controller(config: EnvConfig, engage_angle: float = math.pi / 6) -> C
             feat = features(y, w)
         o = jnp.where(cs["first"], feat, cs["obs_prev"]) if config.delay else feat
         u = mlp_apply(gains, o.astype(y.dtype), kind)
+        if bf is not None:  # the env's voltage low-pass (EnvConfig.action_filter_hz); its state starts at 0
+            u = bf * cs["u"] + (1.0 - bf) * u
         e = (y[1] - 2.0 * np.pi * jnp.floor(y[1] / (2.0 * np.pi))) - np.pi
         mode = (jnp.abs(e) < engage_angle).astype(jnp.int32)
-        return u, {"y": y, "w": w, "obs_prev": feat, "first": jnp.zeros((), bool), "mode": mode}
+        return u, {"y": y, "w": w, "obs_prev": feat, "first": jnp.zeros((), bool), "mode": mode, "u": u}
 
     def record(cs):
         return {"mode": cs["mode"]}
@@ -242,7 +245,15 @@ def policy_program(prog, loop: ClosedLoop) -> str:
         prog.let("S.first", "0.0")
     prog.notes.append(f"Learned MLP policy ({config.obs} observation, {len(layers) - 1} tanh hidden layers of "
                       f"{', '.join(str(np.shape(W)[1]) for W, _ in layers[:-1])}); velocities: its own filtered "
-                      f"differences, cutoff {config.vel_cutoff_hz!r} Hz{'; features one sample late' if config.delay else ''}.")  # fmt: skip
+                      f"differences, cutoff {config.vel_cutoff_hz!r} Hz{'; features one sample late' if config.delay else ''}"
+                      f"{f'; voltage low-pass {config.action_filter_hz!r} Hz' if config.action_filter_hz > 0 else ''}.")  # fmt: skip
+    if config.action_filter_hz > 0:  # the voltage low-pass the policy was trained with (state starts at 0)
+        bf = float(np.exp(-2.0 * np.pi * config.action_filter_hz * T))
+        prog.state["pol_uf"] = 0.0
+        prog.let("pol_un", f"MLP_V_SCALE * tanh({h[0]})")
+        prog.let("pol_u", f"{bf!r} * S.pol_uf + {1.0 - bf!r} * pol_un")
+        prog.let("S.pol_uf", "pol_u")
+        return "pol_u"
     return prog.let("pol_u", f"MLP_V_SCALE * tanh({h[0]})")
 
 

@@ -4,8 +4,8 @@ each task is trained on, the training distribution of plants and sensors, and PP
 **Env** (:func:`recipe_env_config`): a 5 ms policy sample (``ctrl_every = 5`` plant steps of
 1 ms; the plant's input delay, up to 2 ms, lies inside it), the rig's observation pipeline
 (``sincos`` of the 2048-count encoder angles, velocities by the filtered backward difference
-at 50 Hz), Gaussian encoder noise drawn per plant, the voltage-rate penalty ``c_du`` against
-chatter, and the default 135 deg arm limit (a conservative limit inside the travel real
+at 15 Hz), Gaussian encoder noise drawn per plant, a 20 Hz low-pass on the voltage
+(``action_filter_hz``) and the voltage-rate penalty ``c_du`` against chatter, and the default 135 deg arm limit (a conservative limit inside the travel real
 units survive, ``docs/rl.md``). ``swingup``: 5 s episodes from hanging; ``balance``: 2 s from
 the thesis's tilt. For the swing-up, 30 % of the training episodes start at a pendulum
 angle uniform over the circle (``init_random``): those that start near upright meet the
@@ -52,7 +52,7 @@ def recipe_env_config(task: str = "swingup", **overrides) -> EnvConfig:
       the :class:`~ripjax.env.core.EnvConfig`.
     """
     base = dict(task=task, ctrl_every=5, max_steps=1000 if task == "swingup" else 400, obs="sincos",
-                sensor_noise=True, delay=False, c_du=0.3, vel_cutoff_hz=15.0,
+                sensor_noise=True, delay=False, c_du=0.3, vel_cutoff_hz=15.0, action_filter_hz=20.0,
                 init_random=0.3 if task == "swingup" else 0.0)  # fmt: skip
     return EnvConfig(**(base | overrides))
 
