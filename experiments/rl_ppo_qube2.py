@@ -3,8 +3,9 @@ over what the rig leaves uncertain, scored against energy+LQG on plants it was n
 
 1. Train (:func:`ripjax.env.ppo.train_ppo`, the recipe of :mod:`ripjax.env.recipe`, the one
    ``ripjax train --algo ppo --task swingup --preset qube2`` runs): 5 ms policy sample, the
-   rig's observation (2048-count encoder angles as cos/sin, velocities from the 50 Hz filtered
-   difference), encoder noise, the voltage-rate penalty, 5 s episodes, 4096 training plants
+   rig's observation (2048-count encoder angles as cos/sin, velocities from the 15 Hz filtered
+   difference), encoder noise, a 20 Hz low-pass on the voltage, the voltage-rate penalty,
+   5 s episodes, 4096 training plants
    (half from the identified posterior, half from the ``qube2-units`` spread with its input
    delay up to 2 ms), seed 0. Learning curve and env steps per second of training.
 2. Score: ``ripjax.sweep.run_sweep`` (what ``ripjax sweep`` runs) of the deterministic policy
@@ -14,14 +15,17 @@ over what the rig leaves uncertain, scored against energy+LQG on plants it was n
    Wilson intervals. The voltage's total variation ``sum_k |V_{k+1} - V_k|`` of every
    sample, re-simulated bit for bit (:func:`ripjax.sweep.replay.replay_samples`): over the
    whole 5 s and over the last second (the balance) of the successful samples.
+   Scoring runs in a child process with ripjax's XLA options (``--score-only``), as the
+   tests' quick mode does: training runs with XLA's defaults, and the sweep's last bits
+   depend on the compile options.
 
 Usage::
 
-    python experiments/rl_ppo_qube2.py                     # train + score (~10-15 min on 2 cores)
+    python experiments/rl_ppo_qube2.py                     # train + score (~12 min on 2 cores)
     python experiments/rl_ppo_qube2.py --score-only        # re-score the committed policy (1000 plants)
     python experiments/rl_ppo_qube2.py --quick --out /tmp/x   # re-score it on the first 64 plants, compare
 
-Writes ``<out>/rl_ppo_qube2.{json,md}``, ``..._training.png``, the policy
+Writes ``<out>/rl_ppo_qube2.{json,md}``, ``..._training.png`` and ``..._training.json`` (the training record the scoring child reads), the policy
 ``..._policy.npz`` and its loop configuration ``..._loop.toml`` (default ``docs/results``).
 The quick mode re-scores the committed policy on the sweep's first 64 plants (TV: the first
 16) and compares with the full run's ``check64``, computed by the same function.

@@ -101,7 +101,7 @@ def test_ppo_learns_to_balance():
     env = FurutaEnv(recipe_env_config("balance", max_steps=100))
     bank = training_bank(env, "qube2", ["qube2-units"], n=64, seed=0)
     cfg = PPOConfig(num_envs=64, num_steps=32, num_updates=40, epochs=2, minibatches=2, chunk=40, hidden=(16, 16),
-                    critic_hidden=(32, 32), lr=1e-3, log_std_init=-1.0, seed=0)  # fmt: skip
+                    critic_hidden=(32, 32), lr=3e-3, log_std_init=-1.0, seed=0)  # fmt: skip
     r = train_ppo(env, bank, cfg)
     key = jax.random.key(5)
     ret0, _, _ = evaluate_policy(env, r.initial_params.layers, 10.0, bank, key, 32)
