@@ -51,7 +51,7 @@ from ripjax.identify.segments import sample_time  # noqa: E402
 from ripjax.identify.validate import causal_states, prediction_errors, summarize_errors  # noqa: E402
 from ripjax.residual import residual_accelerations  # noqa: E402
 from _results import OUT, committed_run, write_results  # noqa: E402  (experiments/_results.py)
-from identify_ladder import H_ALPHA, H_THETA, START, prbs_logs, realdata_with_prbs  # noqa: E402
+from identify_ladder import H_ALPHA, H_THETA, START, prbs_logs, realdata_main  # noqa: E402
 
 CFG = ResidualConfig(hidden=16, steps=1500, seed=0)
 QUICK_CFG = CFG._replace(steps=30, eval_every=10)
@@ -185,16 +185,7 @@ def main(argv=None) -> int:
         r = committed_run("identify_graybox")
         write_results("identify_graybox", r, table(r), args.out)
         return 0
-    d = realdata_with_prbs()
-    if d is None:
-        return 2
-    r = run(d, quick=args.quick)
-    if args.quick:
-        print(table(r))
-    else:
-        write_results("identify_graybox", r, table(r), args.out)
-        write_plant(r, args.out)
-    return 0
+    return realdata_main("identify_graybox", run, table, args, after=write_plant)
 
 
 if __name__ == "__main__":

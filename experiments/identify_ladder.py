@@ -210,6 +210,13 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="3 rungs on 6 + 3 trajectories, results not written")
     ap.add_argument("--out", type=Path, default=OUT, help="folder for the full run's outputs (default: docs/results)")
     args = ap.parse_args(argv)
+    return realdata_main("identify_ladder", run, table, args, after=write_params)
+
+
+def realdata_main(name: str, run, table, args, after=None) -> int:
+    """The main of a script on the open-loop logs: ``run`` them (``--quick``: print the table
+    only), write ``NAME.{json,md}`` under ``--out`` and ``after(results, out)``; 2 where the
+    shared logs are not here."""
     d = realdata_with_prbs()
     if d is None:
         return 2
@@ -217,8 +224,9 @@ def main(argv=None) -> int:
     if args.quick:
         print(table(r))
     else:
-        write_results("identify_ladder", r, table(r), args.out)
-        write_params(r, args.out)
+        write_results(name, r, table(r), args.out)
+        if after is not None:
+            after(r, args.out)
     return 0
 
 

@@ -26,8 +26,8 @@ import ripjax  # noqa: E402
 from ripjax.identify import DEFAULT_FIT, FitConfig, fit_space  # noqa: E402
 from ripjax.identify.lm import fit_multistart  # noqa: E402
 from ripjax.identify.segments import make_segments, sample_time  # noqa: E402
-from identify_ladder import START, prbs_logs, realdata_with_prbs  # noqa: E402
-from _results import OUT, write_results  # noqa: E402
+from identify_ladder import START, prbs_logs, realdata_main  # noqa: E402
+from _results import OUT  # noqa: E402
 
 
 def run(d: Path, *, quick: bool = False, seed: int = 0) -> dict:
@@ -65,15 +65,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="3 starts on 6 trajectories, results not written")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
-    d = realdata_with_prbs()
-    if d is None:
-        return 2
-    r = run(d, quick=args.quick)
-    if args.quick:
-        print(table(r))
-    else:
-        write_results("identify_multistart", r, table(r), args.out)
-    return 0
+    return realdata_main("identify_multistart", run, table, args)
 
 
 if __name__ == "__main__":
