@@ -62,6 +62,7 @@ def test_zero_residual_changes_nothing_and_a_live_one_adds_its_accelerations():
     np.testing.assert_allclose(vf[1], vf[0], rtol=0)
 
 
+@pytest.mark.slow
 def test_batched_rollouts_of_gray_box_plants_equal_single_ones():
     r = _live()
     cfg = ripjax.RolloutConfig(duration=0.3, dt=2e-3, ctrl_every=1, save_every=5)
@@ -102,6 +103,7 @@ def test_parameter_file_round_trip_and_refusals(tmp_path):
     assert isinstance(residual_from_dict(residual_to_dict(r)), Residual)
 
 
+@pytest.mark.slow
 def test_a_sweep_over_a_gray_box_nominal_plant_carries_the_residual():
     from ripjax.closed_loop import build
     from ripjax.distributions import parse_dist
