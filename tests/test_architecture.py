@@ -215,3 +215,18 @@ def test_no_package_attribute_shadows_a_submodule():
     assert r.returncode == 0, r.stderr
     bad = dict(json.loads(r.stdout.strip().splitlines()[-1]))
     assert not bad, "package attributes shadow submodules:\n" + "\n".join(bad.values())
+
+
+def test_no_test_module_defines_a_test_name_twice():
+    """A second ``def test_x`` in one module replaces the first, which then never runs."""
+    import collections
+
+    twice = {}
+    for f in sorted((ROOT / "tests").glob("test_*.py")):
+        body = ast.parse(f.read_text()).body
+        names = collections.Counter(n.name for n in body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))
+                                    and n.name.startswith("test_"))  # fmt: skip
+        dup = sorted(k for k, v in names.items() if v > 1)
+        if dup:
+            twice[f.name] = dup
+    assert not twice, f"test names defined twice (the first never runs): {twice}"

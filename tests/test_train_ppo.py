@@ -118,34 +118,6 @@ def _load_experiment():
 
 
 @pytest.mark.slow
-def test_train_cli_writes_a_loop_and_refuses_to_overwrite(tmp_path, capsys, monkeypatch):
-    from ripjax.cli import main
-
-    monkeypatch.chdir(tmp_path)
-    out = tmp_path / "run"
-    argv = ["train", "--algo", "ppo", "--task", "balance", "--preset", "qube2", "--dist", "qube2-units", "--out", str(out),
-            "--updates", "2", "--envs", "16", "--steps", "16", "--chunk", "1", "--bank", "16", "--duration", "0.1"]  # fmt: skip
-    assert main(argv) == 0
-    for f in ("policy.npz", "loop.toml", "curve.json", "curve.png", "policy.rrd", "result.json"):
-        assert (out / f).stat().st_size > 0, f
-    assert not [p.name for p in out.iterdir() if ".part" in p.name]
-    res = json.loads((out / "result.json").read_text())
-    assert res["env_steps"] == 2 * 16 * 16 and res["env_steps_per_s"] > 0
-    capsys.readouterr()
-    assert main(argv) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "is not empty" in err and "--overwrite" in err
-    # the loop config runs where a loop config runs
-    assert main(["simulate", "--config", str(out / "loop.toml"), "--controller", "policy", "--preset", "qube2",
-                 "--duration", "0.2", "--json"]) == 0  # fmt: skip
-    assert main(["export", str(out / "loop.toml"), "--controller", "policy", "--preset", "qube2", "--lang", "python",
-                 "--out", str(tmp_path / "exp")]) == 0  # fmt: skip
-    capsys.readouterr()
-    assert main(["train", "--dist", "nonexistent.toml", "--out", str(tmp_path / "r2")]) == 2
-    assert capsys.readouterr().err.startswith("ripjax: error: --dist")
-
-
-@pytest.mark.slow
 def test_quick_mode_rescores_the_committed_policy(tmp_path, capsys):
     mod = _load_experiment()
     rc = mod.main(["--quick", "--out", str(tmp_path)])
